@@ -5,6 +5,7 @@ cameras. Physics at 240 Hz, control at 30 Hz; actions and states in the data's 1
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from importlib.resources import files
 from pathlib import Path
 
@@ -15,12 +16,18 @@ from abc_core import layout
 
 MODEL = "robot_models/station/yam_station_linear_4310_d405/yam_station_linear_4310_d405.xml"
 SIDES = ("left", "right")
+GRIPPER_STROKE = 0.04695  # finger slide range (m); gripper 1.0 = fully open
 KP = (80.0, 80.0, 80.0, 10.0, 10.0, 10.0)  # i2rt/robots/config/yam_v1.yml
 KD = (5.0, 5.0, 5.0, 1.5, 1.5, 1.5)
 GRIPPER_KP, GRIPPER_KD = 200.0, 10.0
-GRIPPER_STROKE = 0.04695  # finger slide range (m); gripper 1.0 = fully open
 CAMERAS = {"top": "top_camera", "left": "left_camera", "right": "right_camera"}  # role -> camera frame body
 D405_FOVY = 58.0
+# Grip pads on each finger's inner face near the tip, in the tool-point frame (z = approach, y = closing axis) of a
+# fully open gripper. The finger meshes' convex hulls swallow the space between the fingers (an open gripper
+# would leave 13 mm), so the meshes are drawn but the pads do the touching.
+PAD_HALF = (0.012, 0.004, 0.022)  # across the finger, thickness, along the finger
+PAD_CENTRE = (0.0, GRIPPER_STROKE + PAD_HALF[1], -0.024)
+PAD_FRICTION = (1.5, 0.02, 0.002)
 TABLE_TOP = 0.0  # the arm bases stand on the table surface
 CENTRE_Y = -0.305  # the model puts the left base at y = 0 and the right one 0.61 m away
 
@@ -43,6 +50,29 @@ class StationConfig:
             raise ValueError(f"timestep {self.timestep} × substeps {self.substeps} must equal 1/{layout.FPS} s")
 
 
+@lru_cache(maxsize=1)
+def _pad_frames() -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Each finger body -> (position, quaternion) of its grip pad in that body's frame."""
+    model = mujoco.MjSpec.from_file(str(model_path())).compile()
+    data = mujoco.MjData(model)
+    for side in SIDES:
+        for j in (7, 8):
+            data.qpos[model.joint(f"{side}_joint{j}").qposadr[0]] = GRIPPER_STROKE
+    mujoco.mj_kinematics(model, data)
+    frames = {}
+    for side in SIDES:
+        tcp = data.site(f"tcp_{side}")
+        tcp_rot = tcp.xmat.reshape(3, 3)
+        for finger, sign in (("tip_left", 1), ("tip_right", -1)):
+            body = data.body(f"{side}_{finger}")
+            body_rot = body.xmat.reshape(3, 3)
+            centre = tcp.xpos + tcp_rot @ (PAD_CENTRE[0], sign * PAD_CENTRE[1], PAD_CENTRE[2])
+            quat = np.empty(4)
+            mujoco.mju_mat2Quat(quat, (body_rot.T @ tcp_rot).ravel())
+            frames[f"{side}_{finger}"] = body_rot.T @ (centre - body.xpos), quat
+    return frames
+
+
 def build_spec(config: StationConfig = StationConfig()) -> mujoco.MjSpec:
     spec = mujoco.MjSpec.from_file(str(model_path()))
     spec.option.timestep = config.timestep
@@ -51,7 +81,12 @@ def build_spec(config: StationConfig = StationConfig()) -> mujoco.MjSpec:
         if body.name.startswith(SIDES):
             body.gravcomp = 1.0  # the real arms hold their pose; without this they sag ~10 cm
     for side in SIDES:
-        spec.add_exclude(bodyname1=f"{side}_base", bodyname2=f"{side}_link1")
+        # I2RT's base/link1 exclude, and no other self-collision: the links' convex hulls overlap where the real
+        # links clear each other (link4 against the gripper would block the wrist), and closed pads touch.
+        arm = [b.name for b in spec.bodies if b.name.startswith(f"{side}_") and b.name != f"{side}_camera"]
+        for i, first in enumerate(arm):
+            for second in arm[i + 1:]:
+                spec.add_exclude(bodyname1=first, bodyname2=second)
         for i in range(6):
             act = spec.add_actuator(name=f"{side}_joint{i + 1}", target=f"{side}_joint{i + 1}",
                                     trntype=mujoco.mjtTrn.mjTRN_JOINT)
@@ -61,6 +96,12 @@ def build_spec(config: StationConfig = StationConfig()) -> mujoco.MjSpec:
         act = spec.add_actuator(name=f"{side}_gripper", target=f"{side}_joint7", trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=GRIPPER_KP, kv=GRIPPER_KD)
         act.ctrlrange, act.ctrllimited = [0.0, GRIPPER_STROKE], True
+    for name, (pos, quat) in _pad_frames().items():
+        finger = spec.body(name)
+        for geom in finger.geoms:
+            geom.contype = geom.conaffinity = 0
+        finger.add_geom(name=f"{name}_pad", type=mujoco.mjtGeom.mjGEOM_BOX, size=PAD_HALF, pos=pos, quat=quat,
+                        friction=PAD_FRICTION, condim=4, rgba=[0.15, 0.15, 0.15, 1], group=3)
     for role, body in CAMERAS.items():
         # The frame bodies are ROS optical frames (z forward, y down); a MuJoCo camera looks along -z, y up.
         spec.body(body).add_camera(name=role, quat=[0, 1, 0, 0], fovy=D405_FOVY)

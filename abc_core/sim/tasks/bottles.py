@@ -12,10 +12,22 @@ BIN_CENTRE = (0.42, CENTRE_Y)
 BIN_INNER = (0.10, 0.14)  # half extents (m) of the inside
 BIN_HEIGHT = 0.12
 WALL = 0.01
-BOTTLE_RADIUS, BOTTLE_HALF_LENGTH = 0.022, 0.06
-# bottles start on either side of the bin, within both arms' reach
-SPAWN_X = (0.25, 0.45)
-SPAWN_Y = ((CENTRE_Y + 0.17, CENTRE_Y + 0.30), (CENTRE_Y - 0.30, CENTRE_Y - 0.17))
+BOTTLE_RADIUS, BOTTLE_HALF_LENGTH = 0.022, 0.045
+# bottles start on either side of the bin, clear of its walls, within each arm's reach
+SPAWN_X = (0.22, 0.48)
+SPAWN_Y = ((CENTRE_Y + 0.25, CENTRE_Y + 0.41), (CENTRE_Y - 0.41, CENTRE_Y - 0.25))
+
+
+def axis_ends(xy: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    half = BOTTLE_HALF_LENGTH * np.array([np.cos(yaw), np.sin(yaw)])
+    return xy - half, xy + half
+
+
+def segment_distance(a0, a1, b0, b1) -> float:
+    """Shortest distance between two 2-D segments (sampled finely enough for spacing objects)."""
+    s = np.linspace(0, 1, 25)[:, None]
+    pa, pb = a0 + s * (a1 - a0), b0 + s * (b1 - b0)
+    return float(np.min(np.linalg.norm(pa[:, None] - pb[None], axis=-1)))
 
 
 class Bottles(SimTask):
@@ -41,21 +53,25 @@ class Bottles(SimTask):
         for i in range(self.bottles):
             body = spec.worldbody.add_body(name=f"bottle{i}", pos=[0, 0, 1])
             body.add_freejoint(name=f"bottle{i}")
+            # condim 6 adds rolling friction, so a nudged bottle stops instead of rolling off the table
             body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[BOTTLE_RADIUS, BOTTLE_HALF_LENGTH, 0],
-                          mass=0.03, rgba=[0.55, 0.8, 0.95, 0.9], friction=[1.2, 0.01, 0.001], condim=4)
+                          mass=0.03, rgba=[0.55, 0.8, 0.95, 0.9], friction=[1.2, 0.01, 0.002], condim=6)
 
     def place(self, station: Station, rng: np.random.Generator) -> None:
-        placed: list[np.ndarray] = []
+        placed: list[tuple[np.ndarray, float]] = []
         for i in range(self.bottles):
             lo, hi = SPAWN_Y[i % 2]
-            for _ in range(100):  # rejection sampling keeps bottles apart
-                xy = np.array([rng.uniform(*SPAWN_X), rng.uniform(lo, hi)])
-                if all(np.linalg.norm(xy - p) > 2.5 * BOTTLE_RADIUS + 0.01 for p in placed):
+            for _ in range(1000):  # rejection sampling keeps the lying bottles apart
+                xy, yaw = np.array([rng.uniform(*SPAWN_X), rng.uniform(lo, hi)]), rng.uniform(0, np.pi)
+                ends = axis_ends(xy, yaw)
+                if all(segment_distance(*ends, *axis_ends(*other)) > 2 * BOTTLE_RADIUS + 0.015
+                       for other in placed):
                     break
-            placed.append(xy)
-            yaw = rng.uniform(0, np.pi)
-            # lying on its side: the capsule axis (z) turned into the table plane, then yawed
-            q_side = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])
+            else:
+                raise RuntimeError(f"no room for bottle {i} (seed draw exhausted)")
+            placed.append((xy, yaw))
+            # lying on its side: the capsule axis (z) turned onto world x, then yawed
+            q_side = np.array([np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0])
             q_yaw = np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
             quat = np.empty(4)
             mujoco.mju_mulQuat(quat, q_yaw, q_side)
