@@ -11,6 +11,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from abc_cli.sim import app as sim_app
 from abc_core.workspace import Workspace
 
 # Prefect reads its settings when first imported: keep its home inside the workspace, and nothing phones home.
@@ -20,6 +21,7 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 
 app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False)
 console = Console()
+app.add_typer(sim_app, name="sim")
 
 
 @app.callback()

@@ -110,6 +110,74 @@ def _probe_size(video: Path) -> tuple[int, int]:
         return s.width, s.height
 
 
+class EpisodeRecorder:
+    """Streams one episode to `root/<task>/episode_<id>`: `add` a step at a time (the camera frames, state and
+    action of that step), then `finish` with the metadata. Everything goes to a temp folder that is renamed into
+    place at the end, so a crash leaves no half episode; `abort` (or leaving a `with` block on an error) cleans up."""
+
+    def __init__(self, root: Path, episode_id: str, task: str,
+                 encoder: EncoderSettings = EncoderSettings(crf=20, threads=1)):
+        self.episode_id, self.task = episode_id, task
+        self.final = Path(root) / task / f"episode_{episode_id}"
+        self.final.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{self.final.name}-", dir=self.final.parent))
+        self._writers = {r: VideoWriter(self.tmp / f"{r}.mp4", encoder) for r in layout.CAMERA_ROLES}
+        self._sizes: dict[str, list[int]] = {}
+        self.states: list[np.ndarray] = []
+        self.actions: list[np.ndarray] = []
+        self.interventions: list[bool] = []
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+    def add(self, frames: Frames, state: np.ndarray, action: np.ndarray, intervention: bool = False) -> None:
+        for role, writer in self._writers.items():
+            writer.write(frames[role])
+            self._sizes.setdefault(role, [frames[role].shape[1], frames[role].shape[0]])
+        self.states.append(np.asarray(state, dtype=np.float64))
+        self.actions.append(np.asarray(action, dtype=np.float64))
+        self.interventions.append(bool(intervention))
+
+    def finish(self, *, prompt: str | None = None, operator_id: str | None = None,
+               collected_at: datetime | None = None, subtasks: Iterable[Subtask] = (), t0_ns: int = 0,
+               with_interventions: bool = False, extra: dict | None = None) -> Path:
+        counts = {r: w.close() for r, w in self._writers.items()}
+        if any(n != len(self) for n in counts.values()):
+            raise ValueError(f"episode_{self.episode_id}: video frames {counts}, {len(self)} state rows")
+        np.save(self.tmp / "states.npy", np.stack(self.states))
+        np.save(self.tmp / "actions.npy", np.stack(self.actions))
+        if with_interventions:
+            np.save(self.tmp / "interventions.npy", np.array(self.interventions, dtype=bool))
+        meta = {
+            "format": FORMAT, "version": VERSION, "episode_id": self.episode_id, "task": self.task,
+            "prompt": prompt or self.task, "operator_id": operator_id,
+            "collected_at": collected_at.isoformat() if collected_at else None,
+            "fps": layout.FPS, "t0_ns": t0_ns, "num_steps": len(self),
+            "joint_names": list(layout.JOINT_NAMES),
+            "cameras": {r: f"{r}.mp4" for r in layout.CAMERA_ROLES},
+            "camera_resolutions": self._sizes,
+            "subtasks": [{"start_step": s.start_step, "end_step": s.end_step, "label": s.label} for s in subtasks],
+            "extra": extra or {},
+        }
+        (self.tmp / "episode.json").write_text(json.dumps(meta, indent=2))
+        if self.final.exists():
+            shutil.rmtree(self.final)
+        os.rename(self.tmp, self.final)
+        return self.final
+
+    def abort(self) -> None:
+        for writer in self._writers.values():
+            writer.__exit__(RuntimeError, None, None)
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def __enter__(self) -> EpisodeRecorder:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.abort()
+
+
 def write_episode(
     root: Path,
     *,
@@ -118,51 +186,17 @@ def write_episode(
     states: np.ndarray,
     actions: np.ndarray,
     frames: Iterable[Frames],
-    prompt: str | None = None,
-    operator_id: str | None = None,
-    collected_at: datetime | None = None,
-    subtasks: Iterable[Subtask] = (),
-    t0_ns: int = 0,
     interventions: np.ndarray | None = None,
-    extra: dict | None = None,
     encoder: EncoderSettings = EncoderSettings(crf=20, threads=1),
+    **meta,
 ) -> Path:
-    """Write one episode folder `root/<task>/episode_<id>` atomically (temp folder, then rename)."""
-    final = Path(root) / task / f"episode_{episode_id}"
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{final.name}-", dir=final.parent))
-    try:
-        np.save(tmp / "states.npy", np.asarray(states, dtype=np.float64))
-        np.save(tmp / "actions.npy", np.asarray(actions, dtype=np.float64))
-        if interventions is not None:
-            np.save(tmp / "interventions.npy", np.asarray(interventions, dtype=bool))
-        writers = {r: VideoWriter(tmp / f"{r}.mp4", encoder) for r in layout.CAMERA_ROLES}
-        sizes: dict[str, list[int]] = {}
-        try:
-            for step in frames:
-                for role, writer in writers.items():
-                    writer.write(step[role])
-                    sizes.setdefault(role, [step[role].shape[1], step[role].shape[0]])
-        finally:
-            counts = {r: w.close() for r, w in writers.items()}
-        if any(n != len(states) for n in counts.values()):
-            raise ValueError(f"episode_{episode_id}: video frames {counts}, {len(states)} state rows")
-        meta = {
-            "format": FORMAT, "version": VERSION, "episode_id": episode_id, "task": task,
-            "prompt": prompt or task, "operator_id": operator_id,
-            "collected_at": collected_at.isoformat() if collected_at else None,
-            "fps": layout.FPS, "t0_ns": t0_ns, "num_steps": int(len(states)),
-            "joint_names": list(layout.JOINT_NAMES),
-            "cameras": {r: f"{r}.mp4" for r in layout.CAMERA_ROLES},
-            "camera_resolutions": sizes,
-            "subtasks": [{"start_step": s.start_step, "end_step": s.end_step, "label": s.label} for s in subtasks],
-            "extra": extra or {},
-        }
-        (tmp / "episode.json").write_text(json.dumps(meta, indent=2))
-        if final.exists():
-            shutil.rmtree(final)
-        os.rename(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return final
+    """Write one whole episode folder `root/<task>/episode_<id>` atomically (see `EpisodeRecorder`)."""
+    flags = np.zeros(len(states), bool) if interventions is None else np.asarray(interventions, bool)
+    with EpisodeRecorder(root, episode_id, task, encoder) as recorder:
+        count = 0
+        for count, frame in enumerate(frames, 1):
+            if count <= len(states):
+                recorder.add(frame, states[count - 1], actions[count - 1], flags[count - 1])
+        if count != len(states):
+            raise ValueError(f"episode_{episode_id}: {count} video frames, {len(states)} state rows")
+        return recorder.finish(with_interventions=interventions is not None, **meta)

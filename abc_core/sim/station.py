@@ -30,6 +30,7 @@ PAD_CENTRE = (0.0, GRIPPER_STROKE + PAD_HALF[1], -0.024)
 PAD_FRICTION = (1.5, 0.02, 0.002)
 TABLE_TOP = 0.0  # the arm bases stand on the table surface
 CENTRE_Y = -0.305  # the model puts the left base at y = 0 and the right one 0.61 m away
+HOME = np.r_[0.0, 0.6, 0.6, 0.0, 0.0, 0.0, 1.0, 0.0, 0.6, 0.6, 0.0, 0.0, 0.0, 1.0]  #: both arms raised, open
 
 
 def model_path() -> Path:

@@ -14,10 +14,9 @@ import numpy as np
 
 from abc_core import layout
 from abc_core.sim.ik import BimanualIK
-from abc_core.sim.station import SIDES, Station
+from abc_core.sim.station import HOME, SIDES, Station
 
 Step = tuple[np.ndarray, str]  # (action14, subtask label)
-HOME = np.r_[0.0, 0.6, 0.6, 0.0, 0.0, 0.0, 1.0, 0.0, 0.6, 0.6, 0.0, 0.0, 0.0, 1.0]
 GRIP = {side: i for side, i in zip(SIDES, layout.GRIPPER_INDICES, strict=True)}
 ARM = {"left": np.r_[layout.LEFT_ARM], "right": np.r_[layout.RIGHT_ARM]}
 

@@ -35,6 +35,7 @@ class SimTask(ABC):
     name: str
     prompt: str
     time_limit_s: float
+    category: str  #: the catalog's task category (catalog/migrations/0001_initial.sql)
 
     @abstractmethod
     def add_objects(self, spec: mujoco.MjSpec) -> None:
@@ -46,7 +47,14 @@ class SimTask(ABC):
 
     @abstractmethod
     def rubric(self, station: Station) -> Rubric:
-        """Score the current state."""
+        """Score the episode so far (the current state, plus any events latched by `observe`)."""
+
+    def observe(self, station: Station) -> None:  # noqa: B027 - an optional hook
+        """Called after every control step. Tasks whose rubric items are events that a later state no longer
+        shows (a mug grasped, a plate picked up) latch them here and clear them in `clear`."""
+
+    def clear(self) -> None:  # noqa: B027 - an optional hook
+        """Forget latched events; called by `reset`."""
 
     def make_station(self, config: StationConfig = StationConfig()) -> Station:
         spec = build_spec(config)
@@ -55,6 +63,7 @@ class SimTask(ABC):
 
     def reset(self, station: Station, seed: int, joints14: np.ndarray | None = None) -> None:
         station.reset(joints14)
+        self.clear()
         self.place(station, np.random.default_rng(seed))
         mujoco.mj_forward(station.model, station.data)
 

@@ -34,6 +34,7 @@ class Bottles(SimTask):
     name = "bottles"
     prompt = "throw the plastic bottles into the bin"
     time_limit_s = 120.0
+    category = "pick-and-place"
 
     def __init__(self, bottles: int = 6):
         if not 1 <= bottles <= 6:

@@ -1,0 +1,157 @@
+"""dishrack: load the two plates into the dish rack. Per plate +1 picked up, +1 in the rack, +1 standing on edge
+in a slot (max 6); 180 s."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
+from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose
+
+PLATES = 2
+# A plate: a thin disc with a raised lip round its edge, standing on a foot so that a finger fits under the rim.
+PLATE_RADIUS, PLATE_HALF_THICKNESS = 0.085, 0.004
+LIP_HEIGHT, LIP_WIDTH, LIP_SEGMENTS = 0.008, 0.014, 16
+FOOT_RADIUS, FOOT_HEIGHT = 0.035, 0.03
+PLATE_REST_Z = TABLE_TOP + FOOT_HEIGHT + PLATE_HALF_THICKNESS  # the disc's centre when lying flat
+RIM_THICKNESS = 2 * PLATE_HALF_THICKNESS + LIP_HEIGHT  # what the fingers pinch
+# The rack: a base with three rows of tines along y; a plate stands between two rows (its face normal along x),
+# its edge cradled by two rails so it cannot roll.
+RACK_CENTRE = (0.45, CENTRE_Y)
+RACK_HALF = (0.085, 0.1, 0.005)
+RACK_TOP = TABLE_TOP + 2 * RACK_HALF[2]
+TINE_ROWS_X = (-0.065, 0.0, 0.065)
+TINES_Y = (-0.09, -0.045, 0.0, 0.045, 0.09)
+TINE_RADIUS, TINE_HEIGHT = 0.004, 0.1
+SLOTS_X = (0.0325, -0.0325)  # slot centres from the rack's centre: the left arm's slot, the right arm's
+SLOT_HALF_WIDTH = 0.0325 - TINE_RADIUS  # clear half width between two tine rows
+RAIL_RADIUS, RAILS_Y = 0.006, (-0.04, 0.04)
+# plates start flat, one on each arm's side of the rack, clear of it
+SPAWN_X = (0.36, 0.44)
+SPAWN_Y = ((CENTRE_Y + 0.215, CENTRE_Y + 0.27), (CENTRE_Y - 0.27, CENTRE_Y - 0.215))
+RACK_JITTER = (0.015, 0.01)
+LIFTED = 0.03  #: how far (m) above its resting height a plate counts as picked up
+UPRIGHT_DEG = 20.0  #: largest angle between a placed plate's face normal and the horizontal
+AT_REST = (0.05, 0.5)  #: largest linear (m/s) and angular (rad/s) speed of a placed plate
+
+
+class Dishrack(SimTask):
+    name = "dishrack"
+    prompt = "put the plates in the dish rack"
+    time_limit_s = 180.0
+
+    def __init__(self):
+        self._picked = [False] * PLATES
+
+    def add_objects(self, spec: mujoco.MjSpec) -> None:
+        box, cyl, capsule = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE
+        # mocap, so that each reset can move the (immovable) rack a little
+        rack = spec.worldbody.add_body(name="rack", pos=[*RACK_CENTRE, TABLE_TOP], mocap=True)
+        wire = [0.75, 0.77, 0.8, 1]
+        rack.add_geom(type=box, size=RACK_HALF, pos=[0, 0, RACK_HALF[2]], rgba=[0.3, 0.32, 0.35, 1])
+        for y in RAILS_Y:
+            rack.add_geom(type=cyl, size=[RAIL_RADIUS, RACK_HALF[0], 0], pos=[0, y, RACK_TOP + RAIL_RADIUS],
+                          quat=[np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0], rgba=wire)
+        for x in TINE_ROWS_X:
+            for y in TINES_Y:
+                half = (TINE_HEIGHT - TINE_RADIUS) / 2
+                rack.add_geom(type=capsule, size=[TINE_RADIUS, half, 0], pos=[x, y, RACK_TOP + half], rgba=wire)
+        for i in range(PLATES):
+            plate = spec.worldbody.add_body(name=f"plate{i}", pos=[0, 0, 1])
+            plate.add_freejoint(name=f"plate{i}")
+            look = dict(rgba=[0.95, 0.95, 0.9, 1] if i == 0 else [0.7, 0.85, 0.95, 1], friction=[1.0, 0.01, 0.001],
+                        condim=4)
+            plate.add_geom(type=cyl, size=[PLATE_RADIUS, PLATE_HALF_THICKNESS, 0], mass=0.12, **look)
+            plate.add_geom(type=cyl, size=[FOOT_RADIUS, FOOT_HEIGHT / 2, 0], mass=0.03,
+                           pos=[0, 0, -PLATE_HALF_THICKNESS - FOOT_HEIGHT / 2], **look)
+            # the lip as box segments: box-box contacts give the pads several points to pinch
+            ring = PLATE_RADIUS - LIP_WIDTH / 2
+            for k in range(LIP_SEGMENTS):
+                a = 2 * np.pi * k / LIP_SEGMENTS
+                plate.add_geom(type=box, size=[LIP_WIDTH / 2, 1.04 * np.pi * ring / LIP_SEGMENTS, LIP_HEIGHT / 2],
+                               pos=[ring * np.cos(a), ring * np.sin(a), PLATE_HALF_THICKNESS + LIP_HEIGHT / 2],
+                               quat=[np.cos(a / 2), 0, 0, np.sin(a / 2)], mass=0.05 / LIP_SEGMENTS, **look)
+
+    def place(self, station: Station, rng: np.random.Generator) -> None:
+        rack = station.model.body("rack").mocapid[0]
+        station.data.mocap_pos[rack] = [*(np.array(RACK_CENTRE) + rng.uniform(-1, 1, 2) * RACK_JITTER), TABLE_TOP]
+        for i in range(PLATES):
+            xy = [rng.uniform(*SPAWN_X), rng.uniform(*SPAWN_Y[i])]
+            yaw = rng.uniform(0, 2 * np.pi)  # the lip is round: only what the cameras see changes
+            set_free_pose(station, f"plate{i}", [*xy, PLATE_REST_Z + 0.001], [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+
+    def clear(self) -> None:
+        self._picked = [False] * PLATES
+
+    # --- what the rubric and the expert look at -------------------------------------------------------------------
+
+    def rack_centre(self, station: Station) -> np.ndarray:
+        return station.data.mocap_pos[station.model.body("rack").mocapid[0]].copy()
+
+    def slot_centre(self, station: Station, side: str) -> np.ndarray:
+        """Where a plate's centre sits when it stands in `side`'s slot."""
+        x, y, _ = self.rack_centre(station) + [SLOTS_X[SIDES.index(side)], 0, 0]
+        return np.r_[x, y, RACK_TOP + RAIL_RADIUS + np.sqrt((PLATE_RADIUS + RAIL_RADIUS) ** 2 - RAILS_Y[1] ** 2)]
+
+    def plate(self, station: Station, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """A plate's centre and face normal (towards its lip)."""
+        body = station.data.body(f"plate{i}")
+        return body.xpos.copy(), body.xmat.reshape(3, 3)[:, 2].copy()
+
+    def touching(self, station: Station, i: int) -> set[str]:
+        """What plate i touches: 'pad', 'table', 'rack' or another body's name."""
+        model, data = station.model, station.data
+        plate = model.body(f"plate{i}").id
+        pads = {model.geom(f"{side}_{tip}_pad").id for side in SIDES for tip in ("tip_left", "tip_right")}
+        rack, table = model.body("rack").id, model.geom("table").id
+        found = set()
+        for contact in data.contact[: data.ncon]:
+            for mine, other in ((contact.geom1, contact.geom2), (contact.geom2, contact.geom1)):
+                if model.geom_bodyid[mine] != plate:
+                    continue
+                if other in pads:
+                    found.add("pad")
+                elif other == table:
+                    found.add("table")
+                elif model.geom_bodyid[other] == rack:
+                    found.add("rack")
+                else:
+                    found.add(model.body(model.geom_bodyid[other]).name)
+        return found
+
+    def in_rack(self, station: Station, i: int) -> bool:
+        (x, y, z), _ = self.plate(station, i)
+        rx, ry, _ = self.rack_centre(station)
+        inside = abs(x - rx) < RACK_HALF[0] and abs(y - ry) < RACK_HALF[1] and RACK_TOP < z < RACK_TOP + 0.12
+        touching = self.touching(station, i)
+        return inside and "rack" in touching and "pad" not in touching
+
+    def placed(self, station: Station, i: int) -> bool:
+        """Standing on edge in a slot, at rest."""
+        if not self.in_rack(station, i):
+            return False
+        (x, _, _), normal = self.plate(station, i)
+        rx = self.rack_centre(station)[0]
+        in_slot = any(abs(x - rx - sx) < SLOT_HALF_WIDTH for sx in SLOTS_X)
+        upright = abs(normal[2]) < np.sin(np.radians(UPRIGHT_DEG))
+        velocity = station.data.qvel[station.model.joint(f"plate{i}").dofadr[0]:][:6]
+        still = np.linalg.norm(velocity[:3]) < AT_REST[0] and np.linalg.norm(velocity[3:]) < AT_REST[1]
+        return in_slot and upright and still
+
+    def picked_up(self, station: Station, i: int) -> bool:
+        """Held by the pads clear of the table, its centre at least LIFTED above where it rests flat."""
+        touching = self.touching(station, i)
+        return "pad" in touching and "table" not in touching and self.plate(station, i)[0][2] > PLATE_REST_Z + LIFTED
+
+    def observe(self, station: Station) -> None:
+        for i in range(PLATES):
+            self._picked[i] = self._picked[i] or self.picked_up(station, i)
+
+    def rubric(self, station: Station) -> Rubric:
+        items = {}
+        for i in range(PLATES):
+            items[f"plate{i} picked up"] = int(self._picked[i])
+            items[f"plate{i} in rack"] = int(self.in_rack(station, i))
+            items[f"plate{i} placed correctly"] = int(self.placed(station, i))
+        return Rubric(items, 3 * PLATES)

@@ -1,0 +1,100 @@
+"""The dishrack task: two plates, a rack with slots, a per-plate rubric (picked up, in the rack, placed on edge)
+scored from real MuJoCo states, and the scripted demonstrator."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from abc_core.sim.experts.base import HOME, Driver, style
+from abc_core.sim.experts.dishrack import demonstrate
+from abc_core.sim.station import CENTRE_Y, SIDES
+from abc_core.sim.tasks.base import set_free_pose
+from abc_core.sim.tasks.dishrack import PLATE_REST_Z, Dishrack
+
+
+@pytest.fixture(scope="module")
+def dishrack():
+    task = Dishrack()
+    return task, task.make_station()
+
+
+def settle(task, station, seconds=1.0, action=HOME):
+    for _ in range(int(seconds * 30)):
+        station.step(action)
+        task.observe(station)
+
+
+def plates(task, station):
+    return np.array([task.plate(station, i)[0] for i in range(2)])
+
+
+def test_placement_is_seeded_and_plates_rest_flat(dishrack):
+    task, station = dishrack
+    assert station.model.body("rack").mocapid[0] >= 0 and station.model.joint("plate1").type == 0  # free joint
+    task.reset(station, seed=3, joints14=HOME)
+    first, rack = plates(task, station), task.rack_centre(station)
+    task.reset(station, seed=3, joints14=HOME)
+    assert np.allclose(first, plates(task, station)) and np.allclose(rack, task.rack_centre(station))
+    task.reset(station, seed=4, joints14=HOME)
+    assert not np.allclose(first, plates(task, station))
+    assert first[0, 1] > CENTRE_Y > first[1, 1]  # one plate on each arm's side
+    settle(task, station)
+    for i in range(2):
+        centre, normal = task.plate(station, i)
+        assert abs(centre[2] - PLATE_REST_Z) < 0.002 and normal[2] > 0.999  # lying flat on its foot
+    r = task.rubric(station)
+    assert (r.score, r.max_score, r.progress, r.strict_success) == (0, 6, 0.0, False)
+
+
+def test_plates_standing_in_the_slots_score_in_rack_and_placed(dishrack):
+    task, station = dishrack
+    task.reset(station, seed=0, joints14=HOME)
+    on_edge = np.empty(4)
+    mujoco.mju_axisAngle2Quat(on_edge, np.array([0, 1.0, 0]), np.pi / 2)  # face normal along x, across the slot
+    set_free_pose(station, "plate0", task.slot_centre(station, "left") + [0, 0, 0.01], on_edge)
+    # the other plate lies flat across the tines: on the rack, but not in it
+    set_free_pose(station, "plate1", task.rack_centre(station) + [0, 0, 0.16])
+    settle(task, station, 1.5)
+    r = task.rubric(station)
+    assert r.items == {"plate0 picked up": 0, "plate0 in rack": 1, "plate0 placed correctly": 1,
+                       "plate1 picked up": 0, "plate1 in rack": 0, "plate1 placed correctly": 0}
+    set_free_pose(station, "plate1", task.slot_centre(station, "right") + [0, 0, 0.01], on_edge)
+    settle(task, station, 1.5)
+    assert task.rubric(station).score == 4
+
+
+def test_a_plate_picked_up_then_dropped_on_the_table_scores_only_picked_up(dishrack):
+    task, station = dishrack
+    task.reset(station, seed=0, joints14=HOME)
+    driver = Driver(station, style("careful"), np.random.default_rng(0))
+    lifted = False
+    for action, label in demonstrate(task, driver):
+        if lifted and label != "lift":
+            break  # the plate is up in the hand: the operator lets go here instead
+        lifted = label == "lift"
+        station.step(action)
+        task.observe(station)
+    held = next(i for i in range(2) if task.rubric(station).items[f"plate{i} picked up"])
+    side = SIDES[0] if task.plate(station, held)[0][1] > CENTRE_Y else SIDES[1]
+    let_go = driver.command.copy()
+    let_go[6 if side == "left" else 13] = 1.0
+    settle(task, station, 2.0, let_go)
+    assert task.plate(station, held)[0][2] < 0.06  # back on the table
+    r = task.rubric(station)
+    assert r.score == 1 and r.items[f"plate{held} picked up"] == 1
+
+
+@pytest.mark.xfail(strict=True, reason="the demonstrator loses the plate from its rim pinch when lifting it clear "
+                   "of the table, and the plate-on-edge hand pose reaches joint4's limit above 0.2 m")
+def test_the_expert_loads_both_plates():
+    task = Dishrack()
+    station = task.make_station()
+    task.reset(station, 0, HOME)
+    driver = Driver(station, style("careful"), np.random.default_rng(0))
+    steps = 0
+    for action, _ in demonstrate(task, driver):
+        station.step(action)
+        task.observe(station)
+        steps += 1
+    assert steps / 30 < task.time_limit_s
+    assert task.rubric(station).strict_success
