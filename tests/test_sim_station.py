@@ -88,3 +88,30 @@ def test_renders_offscreen_without_any_display_setting():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "('top', (32, 32, 3))" in out.stdout
+
+
+def test_light_meshes_keep_the_shape_with_a_few_percent_of_the_triangles():
+    from abc_core.sim.meshes import light_mesh, read_stl
+    from abc_core.sim.station import model_path
+
+    path = str(model_path().parent / "../../arm/yam/v1/assets/link2.stl")
+    vertices, faces = read_stl(path)
+    light_vertices, light_faces = light_mesh(path)
+    assert len(light_faces) < 0.06 * len(faces)
+    assert np.abs(light_vertices.min(0) - vertices.min(0)).max() < 0.004  # the bounding box within 4 mm
+    assert np.abs(light_vertices.max(0) - vertices.max(0)).max() < 0.004
+
+
+def test_profiles_draw_the_same_scene_with_the_same_physics():
+    moved = HOME.copy()
+    moved[[0, 3, 7]] = [0.4, 0.5, -0.3]
+    states, images = {}, {}
+    for profile in ("fast", "quality"):
+        s = Station(StationConfig(profile=profile, image_size=64))
+        s.reset(HOME)
+        for _ in range(20):
+            s.step(moved)
+        states[profile], images[profile] = s.data.qpos.copy(), s.render()["top"].astype(int)
+        s.close()
+    assert np.array_equal(states["fast"], states["quality"])  # the light twins neither collide nor weigh
+    assert np.abs(images["fast"] - images["quality"]).mean() < 12  # and look like the real meshes

@@ -13,6 +13,7 @@ import mujoco
 import numpy as np
 
 from abc_core import layout
+from abc_core.sim.meshes import light_mesh
 
 MODEL = "robot_models/station/yam_station_linear_4310_d405/yam_station_linear_4310_d405.xml"
 SIDES = ("left", "right")
@@ -28,6 +29,7 @@ D405_FOVY = 58.0
 PAD_HALF = (0.012, 0.004, 0.022)  # across the finger, thickness, along the finger
 PAD_CENTRE = (0.0, GRIPPER_STROKE + PAD_HALF[1], -0.024)
 PAD_FRICTION = (1.5, 0.02, 0.002)
+LIGHT_GROUP, FULL_GROUP = 1, 2  # geom groups of the light mesh twins (fast profile) and I2RT's meshes (quality)
 TABLE_TOP = 0.0  # the arm bases stand on the table surface
 CENTRE_Y = -0.305  # the model puts the left base at y = 0 and the right one 0.61 m away
 HOME = np.r_[0.0, 0.6, 0.6, 0.0, 0.0, 0.0, 1.0, 0.0, 0.6, 0.6, 0.0, 0.0, 0.0, 1.0]  #: both arms raised, open
@@ -97,6 +99,7 @@ def build_spec(config: StationConfig = StationConfig()) -> mujoco.MjSpec:
         act = spec.add_actuator(name=f"{side}_gripper", target=f"{side}_joint7", trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=GRIPPER_KP, kv=GRIPPER_KD)
         act.ctrlrange, act.ctrllimited = [0.0, GRIPPER_STROKE], True
+    _add_light_meshes(spec)
     for name, (pos, quat) in _pad_frames().items():
         finger = spec.body(name)
         for geom in finger.geoms:
@@ -131,6 +134,23 @@ def build_spec(config: StationConfig = StationConfig()) -> mujoco.MjSpec:
     return spec
 
 
+def _add_light_meshes(spec: mujoco.MjSpec) -> None:
+    """Give every mesh geom a light visual twin (geom group 1, no contacts, no mass) and move the original to
+    group 2: the fast profile draws the twins, the quality profile the originals; physics is the same in both."""
+    root = model_path().parent / spec.meshdir
+    for mesh in list(spec.meshes):
+        vertices, faces = light_mesh(str((root / mesh.file).resolve()))
+        light = spec.add_mesh(name=f"{mesh.name}_light", uservert=(vertices * mesh.scale).ravel().tolist(),
+                              userface=faces.ravel().tolist())
+        light.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+    for geom in [g for g in spec.geoms if g.type == mujoco.mjtGeom.mjGEOM_MESH]:
+        twin = geom.parent.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"{geom.meshname}_light",
+                                    pos=geom.pos, quat=geom.quat, material=geom.material, rgba=geom.rgba,
+                                    contype=0, conaffinity=0, group=LIGHT_GROUP, density=0)
+        twin.mass = 0
+        geom.group = FULL_GROUP
+
+
 class Station:
     """A compiled station: `reset`, `step(action14)` at 30 Hz, `state()` and `render()` in the data's layout."""
 
@@ -146,6 +166,8 @@ class Station:
         self._scene_option = mujoco.MjvOption()
         if config.profile == "fast":
             self._scene_option.flags[mujoco.mjtVisFlag.mjVIS_TEXTURE] = 0  # flat colours draw faster
+        self._scene_option.geomgroup[:] = 0
+        self._scene_option.geomgroup[[0, LIGHT_GROUP if config.profile == "fast" else FULL_GROUP]] = 1
         self._scene_option.sitegroup[:] = 0  # TCP markers are for debugging, not for the cameras
 
     def reset(self, joints14: np.ndarray | None = None) -> None:

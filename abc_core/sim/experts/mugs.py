@@ -20,12 +20,13 @@ from abc_core.sim.tasks.mugs import MUG_RADIUS, Mugs
 BASE = {"left": np.r_[0.0, 0.0], "right": np.r_[0.0, 2 * CENTRE_Y]}
 PAD_BEHIND_TCP = 0.024  # the pads' centre lies this far behind the tool point, along the approach
 FORWARD, BACK = np.radians(25), np.radians(115)  # the tilts (from forward-horizontal, down) a quarter turn joins
-MAX_YAW = np.radians(40)  # how far the hand turns from the direction out of the arm's base
+MAX_YAW = np.radians(55)  # how far the hand turns from the direction out of the arm's base
 GRIP_UPSIDE_DOWN = 0.035  # pads' centre above the table on the upside-down mug (from its rim)
 GRIP_LYING = 0.055  # pads' centre from the bottom along the lying mug's axis
 LIFT = 0.1
 APPROACH = 0.08  # the last stretch before a grasp is straight along the tool's axis
-TRIES = 3
+FUMBLE_SHORT = 0.085  # the fingertips stop this far short of the mug's centre, in the air
+TRIES = 5  # quarter turns per mug, two of them needed
 
 
 def hand(forward: np.ndarray, tilt: float) -> mink.SO3:
@@ -68,8 +69,8 @@ def demonstrate(task: Mugs, driver: Driver) -> Iterator[Step]:
         start, end = hand(forward, tilts[0]), hand(forward, tilts[1])
         pads = driver.aim(pads)
         approach = start.as_matrix()[:, 2]
-        if rng.random() < style.regrasp_p:  # a fumble: close beside the mug, notice, open and go again
-            off = pads + start.as_matrix()[:, 1] * rng.choice([-1, 1]) * 0.03
+        if rng.random() < style.regrasp_p:  # a fumble: close short of the mug, notice, open and go again
+            off = pads - FUMBLE_SHORT * approach
             yield from driver.move("reach mug", 1.2, {side: tool_at(off - APPROACH * approach, start)}, {side: 1.0})
             yield from driver.move("grasp", 0.6, {side: tool_at(off, start)})
             yield from driver.move("grasp", 0.4, grip={side: 0.0})

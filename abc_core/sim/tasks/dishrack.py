@@ -16,20 +16,22 @@ LIP_HEIGHT, LIP_WIDTH, LIP_SEGMENTS = 0.008, 0.014, 16
 FOOT_RADIUS, FOOT_HEIGHT = 0.035, 0.03
 PLATE_REST_Z = TABLE_TOP + FOOT_HEIGHT + PLATE_HALF_THICKNESS  # the disc's centre when lying flat
 RIM_THICKNESS = 2 * PLATE_HALF_THICKNESS + LIP_HEIGHT  # what the fingers pinch
-# The rack: a base with three rows of tines along y; a plate stands between two rows (its face normal along x),
-# its edge cradled by two rails so it cannot roll.
+# The rack: a base with three rows of tines along x; a plate stands between two rows (its face normal along y),
+# its edge cradled by two rails across the slots so it cannot roll. The slots are open at their ends.
 RACK_CENTRE = (0.45, CENTRE_Y)
-RACK_HALF = (0.085, 0.1, 0.005)
+RACK_HALF = (0.1, 0.085, 0.005)
 RACK_TOP = TABLE_TOP + 2 * RACK_HALF[2]
-TINE_ROWS_X = (-0.065, 0.0, 0.065)
-TINES_Y = (-0.09, -0.045, 0.0, 0.045, 0.09)
+TINE_ROWS_Y = (-0.065, 0.0, 0.065)
+TINES_X = (-0.09, -0.045, 0.0, 0.045, 0.09)
 TINE_RADIUS, TINE_HEIGHT = 0.004, 0.1
-SLOTS_X = (0.0325, -0.0325)  # slot centres from the rack's centre: the left arm's slot, the right arm's
+SLOTS_Y = (0.0325, -0.0325)  # slot centres from the rack's centre: the left arm's slot, the right arm's
 SLOT_HALF_WIDTH = 0.0325 - TINE_RADIUS  # clear half width between two tine rows
-RAIL_RADIUS, RAILS_Y = 0.006, (-0.04, 0.04)
-# plates start flat, one on each arm's side of the rack, clear of it
-SPAWN_X = (0.36, 0.44)
-SPAWN_Y = ((CENTRE_Y + 0.215, CENTRE_Y + 0.27), (CENTRE_Y - 0.27, CENTRE_Y - 0.215))
+RAIL_RADIUS, RAILS_X = 0.006, (-0.04, 0.04)
+# plates start flat on each arm's side, close enough to its base to be tipped up on edge: polar ranges about the
+# base (distance, bearing towards the centre line)
+SPAWN_DISTANCE = (0.33, 0.365)
+SPAWN_BEARING = (np.radians(3), np.radians(16))
+BASES_Y = (0.0, 2 * CENTRE_Y)
 RACK_JITTER = (0.015, 0.01)
 LIFTED = 0.03  #: how far (m) above its resting height a plate counts as picked up
 UPRIGHT_DEG = 20.0  #: largest angle between a placed plate's face normal and the horizontal
@@ -45,22 +47,26 @@ class Dishrack(SimTask):
         self._picked = [False] * PLATES
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
+        # A plate hangs from a pinch of its rim: with the default pyramidal friction cones it creeps out of the
+        # 1.6 N pinch; elliptic cones with a high impratio hold it, as MuJoCo recommends for grasping.
+        spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+        spec.option.impratio = 10
         box, cyl, capsule = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE
         # mocap, so that each reset can move the (immovable) rack a little
         rack = spec.worldbody.add_body(name="rack", pos=[*RACK_CENTRE, TABLE_TOP], mocap=True)
         wire = [0.75, 0.77, 0.8, 1]
         rack.add_geom(type=box, size=RACK_HALF, pos=[0, 0, RACK_HALF[2]], rgba=[0.3, 0.32, 0.35, 1])
-        for y in RAILS_Y:
-            rack.add_geom(type=cyl, size=[RAIL_RADIUS, RACK_HALF[0], 0], pos=[0, y, RACK_TOP + RAIL_RADIUS],
-                          quat=[np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0], rgba=wire)
-        for x in TINE_ROWS_X:
-            for y in TINES_Y:
+        for x in RAILS_X:
+            rack.add_geom(type=cyl, size=[RAIL_RADIUS, RACK_HALF[1], 0], pos=[x, 0, RACK_TOP + RAIL_RADIUS],
+                          quat=[np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0], rgba=wire)
+        for y in TINE_ROWS_Y:
+            for x in TINES_X:
                 half = (TINE_HEIGHT - TINE_RADIUS) / 2
                 rack.add_geom(type=capsule, size=[TINE_RADIUS, half, 0], pos=[x, y, RACK_TOP + half], rgba=wire)
         for i in range(PLATES):
             plate = spec.worldbody.add_body(name=f"plate{i}", pos=[0, 0, 1])
             plate.add_freejoint(name=f"plate{i}")
-            look = dict(rgba=[0.95, 0.95, 0.9, 1] if i == 0 else [0.7, 0.85, 0.95, 1], friction=[1.0, 0.01, 0.001],
+            look = dict(rgba=[0.95, 0.95, 0.9, 1] if i == 0 else [0.7, 0.85, 0.95, 1], friction=[1.0, 0.05, 0.001],
                         condim=4)
             plate.add_geom(type=cyl, size=[PLATE_RADIUS, PLATE_HALF_THICKNESS, 0], mass=0.12, **look)
             plate.add_geom(type=cyl, size=[FOOT_RADIUS, FOOT_HEIGHT / 2, 0], mass=0.03,
@@ -77,7 +83,9 @@ class Dishrack(SimTask):
         rack = station.model.body("rack").mocapid[0]
         station.data.mocap_pos[rack] = [*(np.array(RACK_CENTRE) + rng.uniform(-1, 1, 2) * RACK_JITTER), TABLE_TOP]
         for i in range(PLATES):
-            xy = [rng.uniform(*SPAWN_X), rng.uniform(*SPAWN_Y[i])]
+            distance, bearing = rng.uniform(*SPAWN_DISTANCE), rng.uniform(*SPAWN_BEARING)
+            towards_centre = -1 if i == 0 else 1  # plate0 on the left arm's side
+            xy = [distance * np.cos(bearing), BASES_Y[i] + towards_centre * distance * np.sin(bearing)]
             yaw = rng.uniform(0, 2 * np.pi)  # the lip is round: only what the cameras see changes
             set_free_pose(station, f"plate{i}", [*xy, PLATE_REST_Z + 0.001], [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
 
@@ -91,8 +99,8 @@ class Dishrack(SimTask):
 
     def slot_centre(self, station: Station, side: str) -> np.ndarray:
         """Where a plate's centre sits when it stands in `side`'s slot."""
-        x, y, _ = self.rack_centre(station) + [SLOTS_X[SIDES.index(side)], 0, 0]
-        return np.r_[x, y, RACK_TOP + RAIL_RADIUS + np.sqrt((PLATE_RADIUS + RAIL_RADIUS) ** 2 - RAILS_Y[1] ** 2)]
+        x, y, _ = self.rack_centre(station) + [0, SLOTS_Y[SIDES.index(side)], 0]
+        return np.r_[x, y, RACK_TOP + RAIL_RADIUS + np.sqrt((PLATE_RADIUS + RAIL_RADIUS) ** 2 - RAILS_X[1] ** 2)]
 
     def plate(self, station: Station, i: int) -> tuple[np.ndarray, np.ndarray]:
         """A plate's centre and face normal (towards its lip)."""
@@ -131,9 +139,9 @@ class Dishrack(SimTask):
         """Standing on edge in a slot, at rest."""
         if not self.in_rack(station, i):
             return False
-        (x, _, _), normal = self.plate(station, i)
-        rx = self.rack_centre(station)[0]
-        in_slot = any(abs(x - rx - sx) < SLOT_HALF_WIDTH for sx in SLOTS_X)
+        (_, y, _), normal = self.plate(station, i)
+        ry = self.rack_centre(station)[1]
+        in_slot = any(abs(y - ry - sy) < SLOT_HALF_WIDTH for sy in SLOTS_Y)
         upright = abs(normal[2]) < np.sin(np.radians(UPRIGHT_DEG))
         velocity = station.data.qvel[station.model.joint(f"plate{i}").dofadr[0]:][:6]
         still = np.linalg.norm(velocity[:3]) < AT_REST[0] and np.linalg.norm(velocity[3:]) < AT_REST[1]

@@ -1,0 +1,127 @@
+"""ABC-Sim benchmark: `python -m bench.sim [--seeds 10] [--image-size 224]`.
+
+Measured in one run and printed as tables, with the machine's load at start and end:
+1. control steps/s (30 Hz steps of 8 physics substeps at 240 Hz) on the bottles scene with six bottles, without
+   rendering and with the three cameras rendered after every step (fast profile);
+2. three-camera observations/s per render profile (fast, quality) at the image size;
+3. expert episodes/minute per task: physics only (what the success table costs), and recorded (rendered at the
+   image size and encoded to the recorder format, one process, one episode per task);
+4. the experts' success table: strict success and mean progress per task and operator style over seeds
+   0..N-1 (bottles with 1 and with 6 bottles), run across all cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from abc_core.sim.demos import DemoSpec, record_demo, run_expert
+from abc_core.sim.env import make_env
+from abc_core.sim.experts import EXPERTS, STYLES
+from abc_core.sim.station import HOME
+from bench.machine import machine_load
+
+VARIANTS = {"bottles": [{"bottles": 1}, {"bottles": 6}], "mugs": [{}], "dishrack": [{}]}
+
+
+def variant_name(task: str, options: dict) -> str:
+    return task + "".join(f" ({v} {k})" for k, v in options.items())
+
+
+def control_rate(render: bool, image_size: int, seconds: float = 5.0) -> float:
+    env = make_env("bottles", 0, "fast", image_size, render=render, bottles=6)
+    env.reset()
+    wave = np.zeros(14)
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        wave[[0, 7]] = 0.3 * np.sin(steps / 30)  # keep the arms moving, so contacts and rendering change
+        env.step(HOME + wave)
+        steps += 1
+    rate = steps / (time.perf_counter() - start)
+    env.close()
+    return rate
+
+
+def observation_rate(profile: str, image_size: int, seconds: float = 5.0) -> float:
+    env = make_env("bottles", 0, profile, image_size, bottles=6)
+    env.reset()
+    env.observation()  # the first render creates the GL context
+    n, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        env.observation()
+        n += 1
+    rate = n / (time.perf_counter() - start)
+    env.close()
+    return rate
+
+
+def expert_trial(job: tuple[str, dict, str, int]) -> tuple[str, dict, str, int, bool, float, float, int]:
+    task, options, style, seed = job
+    env = make_env(task, render=False, **options)
+    start = time.process_time()
+    info = None
+    for step in run_expert(env, style, seed):
+        info = step[3]
+    cpu = time.process_time() - start
+    return task, options, style, seed, info.rubric.strict_success, info.rubric.progress, cpu, info.step
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10, help="seeds per task and style in the success table")
+    parser.add_argument("--image-size", type=int, default=224)
+    args = parser.parse_args()
+    console = Console()
+    load_start = machine_load()
+    size = args.image_size
+
+    rates = Table(title=f"ABC-Sim speed on this CPU ({size}×{size} cameras)")
+    for column in ("measure", "value"):
+        rates.add_column(column)
+    rates.add_row("control steps/s, physics only (bottles, 6)", f"{control_rate(False, size):.0f}")
+    rates.add_row("control steps/s, rendering 3 cameras (fast)", f"{control_rate(True, size):.1f}")
+    for profile in ("fast", "quality"):
+        rates.add_row(f"3-camera observations/s, {profile}", f"{observation_rate(profile, size):.1f}")
+
+    jobs = [(task, options, style, seed) for task in EXPERTS for options in VARIANTS.get(task, [{}])
+            for style in STYLES for seed in range(args.seeds)]
+    with ProcessPoolExecutor(multiprocessing.cpu_count(), mp_context=multiprocessing.get_context("forkserver")) as pool:
+        trials = list(pool.map(expert_trial, jobs))
+    success = Table(title=f"scripted experts: strict success and mean progress over seeds 0..{args.seeds - 1}")
+    for column in ("task", *STYLES, "mean episode (s)"):
+        success.add_column(column)
+    for task in EXPERTS:
+        for options in VARIANTS.get(task, [{}]):
+            mine = [t for t in trials if t[0] == task and t[1] == options]
+            cells = []
+            for style in STYLES:
+                rows = [t for t in mine if t[2] == style]
+                cells.append(f"{np.mean([t[4] for t in rows]):.0%} ({np.mean([t[5] for t in rows]):.0%})")
+            seconds = np.mean([t[7] for t in mine]) / 30
+            success.add_row(variant_name(task, options), *cells, f"{seconds:.1f}")
+            cpu_minutes = sum(t[6] for t in mine) / 60
+            rates.add_row(f"expert episodes/min, physics only: {variant_name(task, options)}",
+                          f"{len(mine) / cpu_minutes:.1f}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for task in EXPERTS:
+            options = VARIANTS.get(task, [{}])[0]
+            start = time.perf_counter()
+            record_demo(DemoSpec(task, 0, "careful", image_size=size, task_options=options), Path(tmp))
+            rates.add_row(f"expert episodes/min, recorded: {variant_name(task, options)}",
+                          f"{60 / (time.perf_counter() - start):.2f}")
+    console.print(rates)
+    console.print(success)
+    console.print(f"machine load (1/5/15 min) at start {load_start}, at end {machine_load()}; "
+                  f"{multiprocessing.cpu_count()} cores")
+
+
+if __name__ == "__main__":
+    main()
