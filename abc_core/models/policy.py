@@ -1,0 +1,215 @@
+"""ABC-DiT: a shared ViT over the three cameras, a prompt encoder, a proprio MLP and the DiT action head, trained by
+flow matching with training-time RTC, sampled with 10 Euler steps that keep an executed prefix pinned.
+
+Time convention: t = 1 is noise. x_t = (1 − t)·a + t·ε and the head predicts u = ε − a, so an Euler step from t
+to t − Δ is x ← x − Δ·u."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from abc_core import layout
+from abc_core.models.dit import ActionHead, HeadConfig
+from abc_core.models.layers import CrossAttention
+from abc_core.models.text import BuiltinText
+from abc_core.models.vit import VIT_PRESETS, ViT, ViTConfig
+
+CONDITIONINGS = ("xattn", "adaln")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    preset: str = "tiny"
+    conditioning: str = "xattn"  #: "xattn": pooled cross-attention; "adaln": camera summaries in AdaLN only
+    vision: ViTConfig = field(default_factory=lambda: VIT_PRESETS["tiny"])
+    head: HeadConfig = field(default_factory=lambda: HeadConfig(128, 4, 4))
+    text_dim: int = 512
+    queries_per_image: int = 12
+    cameras: int = len(layout.CAMERA_ROLES)
+    state_dim: int = layout.DIM
+    action_dim: int = layout.DIM
+    chunk: int = layout.CHUNK
+    max_prefix: int = 7  #: training-time RTC draws a prefix length from 0..max_prefix per sample
+    prefix_noise: float = 0.05
+    p_operator: float = 0.2  #: conditioning dropout: operator id appended to the prompt with this probability
+    p_subtask: float = 0.2  #: subtask appended (where annotated)
+    p_drop_proprio: float = 0.1
+
+    def __post_init__(self):
+        if self.conditioning not in CONDITIONINGS:
+            raise ValueError(f"conditioning {self.conditioning!r}: expected one of {', '.join(CONDITIONINGS)}")
+        if not 0 <= self.max_prefix < self.chunk:
+            raise ValueError(f"max_prefix {self.max_prefix}: expected 0..{self.chunk - 1}")
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> PolicyConfig:
+        vision = {k: tuple(v) if isinstance(v, list) else v for k, v in d["vision"].items()}  # JSON has no tuples
+        return cls(**{**d, "vision": ViTConfig(**vision), "head": HeadConfig(**d["head"])})
+
+
+#: Action-head sizes; with the ViT-B backbone these are the paper's S, B, L and xL (see README: model sizes).
+HEAD_PRESETS = {
+    "tiny": HeadConfig(128, 4, 4),
+    "S": HeadConfig(768, 10, 12),
+    "B": HeadConfig(1024, 11, 16),
+    "L": HeadConfig(1280, 18, 20),
+    "xL": HeadConfig(1536, 32, 24),
+}
+
+
+def preset(name: str, **overrides) -> PolicyConfig:
+    if name not in HEAD_PRESETS:
+        raise ValueError(f"unknown model preset {name!r}; available: {', '.join(HEAD_PRESETS)}")
+    vision = VIT_PRESETS["tiny" if name == "tiny" else "B"]
+    return replace(PolicyConfig(preset=name, vision=vision, head=HEAD_PRESETS[name]), **overrides)
+
+
+class AttentionPool(nn.Module):
+    """`queries` learned latent tokens per image attend to that image's patch tokens."""
+
+    def __init__(self, width: int, vision_width: int, heads: int, queries: int, cameras: int):
+        super().__init__()
+        self.queries = nn.Parameter(torch.randn(1, queries, width) * 0.02)
+        self.camera = nn.Parameter(torch.randn(cameras, 1, width) * 0.02)
+        self.attn = CrossAttention(width, heads, memory_dim=vision_width)
+        self.norm = nn.LayerNorm(width)
+
+    def forward(self, patches: torch.Tensor) -> torch.Tensor:
+        """(B, cameras, P, vision_width) -> (B, cameras·queries, width)."""
+        b, cams, p, w = patches.shape
+        q = (self.queries + self.camera[None]).expand(b, -1, -1, -1).reshape(b * cams, -1, self.queries.shape[-1])
+        pooled = self.attn(q, patches.reshape(b * cams, p, w)) + q
+        return self.norm(pooled).reshape(b, cams * self.queries.shape[1], -1)
+
+
+@dataclass
+class Conditioning:
+    """What the head needs besides the noisy chunk; computed once per observation, reused by every Euler step."""
+
+    vector: torch.Tensor  # (B, width)
+    memory: torch.Tensor | None  # (B, M, width) for xattn
+
+
+def compose_prompt(prompt: str, operator: str, subtask: str, rng: np.random.Generator, p_operator: float,
+                   p_subtask: float) -> str:
+    """The prompt with the operator id and the subtask appended, each with its probability (subtask only where
+    annotated): conditioning dropout, so the policy runs with or without them."""
+    parts = [prompt]
+    if operator and rng.random() < p_operator:
+        parts.append(f"operator: {operator}")
+    if subtask and rng.random() < p_subtask:
+        parts.append(f"subtask: {subtask}")
+    return "; ".join(parts)
+
+
+class ABCPolicy(nn.Module):
+    def __init__(self, config: PolicyConfig, vision: nn.Module | None = None, text: nn.Module | None = None):
+        super().__init__()
+        c = self.config = config
+        d = c.head.width
+        self.vision = vision or ViT(c.vision)
+        self.text = text or BuiltinText(out_dim=c.text_dim)
+        vw = self.vision.width
+        self.text_proj = nn.Linear(c.text_dim, d)
+        self.proprio = nn.Sequential(nn.Linear(c.state_dim, d), nn.SiLU(), nn.Linear(d, d))
+        self.no_proprio = nn.Parameter(torch.zeros(d))  # stands in for a dropped state
+        if c.conditioning == "xattn":
+            self.pool = AttentionPool(d, vw, c.head.heads, c.queries_per_image, c.cameras)
+            inputs = 2 * d
+        else:
+            self.summary = nn.Linear(vw, d)
+            self.camera = nn.Parameter(torch.randn(c.cameras, d) * 0.02)
+            inputs = (c.cameras + 2) * d
+        self.cond = nn.Sequential(nn.Linear(inputs, d), nn.SiLU(), nn.Linear(d, d))
+        self.head = ActionHead(c.head, c.action_dim, c.chunk, cross=c.conditioning == "xattn")
+
+    # -- conditioning -------------------------------------------------------------------------------------------
+    def encode(self, images: torch.Tensor, state: torch.Tensor, prompts: list[str],
+               drop_proprio: torch.Tensor | None = None) -> Conditioning:
+        """images (B, cameras, 3, H, W) uint8 or float in [0, 1]; state (B, state_dim) normalized."""
+        b, cams = images.shape[:2]
+        x = images.flatten(0, 1)
+        x = x.float() / 255.0 if not x.is_floating_point() else x
+        cls, patches = self.vision(x)
+        parts = [self.text_proj(self.text(prompts))]
+        proprio = self.proprio(state)
+        if drop_proprio is not None:
+            proprio = torch.where(drop_proprio[:, None], self.no_proprio.expand_as(proprio), proprio)
+        parts.append(proprio)
+        memory = None
+        if self.config.conditioning == "xattn":
+            memory = self.pool(patches.reshape(b, cams, *patches.shape[1:]))
+        else:
+            summaries = self.summary(cls.reshape(b, cams, -1)) + self.camera
+            parts = [summaries.flatten(1), *parts]
+        return Conditioning(self.cond(torch.cat(parts, dim=-1)), memory)
+
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cond: Conditioning) -> torch.Tensor:
+        return self.head(x_t, t, cond.vector, cond.memory)
+
+    # -- training -----------------------------------------------------------------------------------------------
+    def loss(self, batch: dict, generator: torch.Generator | None = None, rng: np.random.Generator | None = None
+             ) -> torch.Tensor:
+        """Flow-matching loss with training-time RTC on a batch from `ChunkDataset`."""
+        c = self.config
+        actions = batch["actions"]
+        b, horizon, _ = actions.shape
+        device = actions.device
+        rng = rng or np.random.default_rng()
+        prompts = [compose_prompt(p, o, s, rng, c.p_operator, c.p_subtask)
+                   for p, o, s in zip(batch["prompt"], batch["operator_id"], batch["subtask"], strict=True)]
+        drop = torch.rand(b, generator=generator).to(device) < c.p_drop_proprio
+        cond = self.encode(batch["images"], batch["state"], prompts, drop)
+
+        noise = torch.randn(actions.shape, generator=generator).to(device)
+        t = torch.rand(b, 1, generator=generator).to(device).expand(b, horizon)
+        prefix_len = torch.randint(0, c.max_prefix + 1, (b, 1), generator=generator).to(device)
+        in_prefix = torch.arange(horizon, device=device)[None] < prefix_len  # (B, T)
+        t_tok = torch.where(in_prefix, torch.zeros_like(t), t)
+        x_t = (1 - t_tok[..., None]) * actions + t_tok[..., None] * noise
+        prefix_jitter = c.prefix_noise * torch.randn(actions.shape, generator=generator).to(device)
+        x_t = torch.where(in_prefix[..., None], actions + prefix_jitter, x_t)
+        target = noise - actions
+        error = F.mse_loss(self.velocity(x_t, t_tok, cond), target, reduction="none").mean(-1)
+        weight = (~in_prefix & ~batch["action_is_pad"].to(device)).float()  # the postfix, inside the episode
+        return (error * weight).sum() / weight.sum().clamp(min=1.0)
+
+    # -- inference ----------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample(self, cond: Conditioning, prefix: torch.Tensor | None = None, steps: int = 10,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """A normalized action chunk (B, chunk, action_dim) by `steps` Euler steps from noise; `prefix`
+        (B, d, action_dim), the actions already executed, is pinned after every step (inference-time RTC)."""
+        c = self.config
+        b = cond.vector.shape[0]
+        device = cond.vector.device
+        x = torch.randn(b, c.chunk, c.action_dim, generator=generator).to(device)
+        d = 0 if prefix is None else prefix.shape[1]
+        in_prefix = torch.arange(c.chunk, device=device)[None].expand(b, -1) < d
+        for i in range(steps):
+            t = 1.0 - i / steps
+            if d:
+                x[:, :d] = prefix
+            t_tok = torch.where(in_prefix, torch.zeros(b, c.chunk, device=device),
+                                torch.full((b, c.chunk), t, device=device))
+            x = x - (1.0 / steps) * self.velocity(x, t_tok, cond)
+        if d:
+            x[:, :d] = prefix
+        return x
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def head_parameters(policy: ABCPolicy) -> int:
+    """Everything but the vision backbone and the prompt encoder: the action head and its conditioning."""
+    return count_parameters(policy) - count_parameters(policy.vision) - count_parameters(policy.text)

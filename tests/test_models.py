@@ -1,0 +1,251 @@
+"""ABC-DiT: preset sizes against the paper's, pretrained-weight layouts, RoPE, flow matching with RTC."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from abc_core.models.dit import HeadConfig
+from abc_core.models.policy import ABCPolicy, PolicyConfig, compose_prompt, count_parameters, head_parameters, preset
+from abc_core.models.text import ClipTokenizer, byte_characters, load_clip_text
+from abc_core.models.vit import CLIP_MEAN, CLIP_STD, VIT_PRESETS, Rope2D, ViT, ViTConfig
+from abc_core.models.weights import WeightsError, load_vision
+
+PAPER_HEADS = {"S": 153e6, "B": 290e6, "L": 746e6, "xL": 1.93e9}
+
+
+@pytest.mark.parametrize("name", list(PAPER_HEADS))
+def test_presets_match_the_papers_sizes(name):
+    with torch.device("meta"):
+        policy = ABCPolicy(preset(name, vision=VIT_PRESETS["dinov3-B"]))
+    assert abs(head_parameters(policy) / PAPER_HEADS[name] - 1) < 0.05
+    assert abs(count_parameters(policy.vision) / 85.7e6 - 1) < 0.01  # DINOv3 ViT-B/16, as the FLOPs table says
+
+
+def small_vit(**kw) -> ViT:
+    torch.manual_seed(0)
+    config = ViTConfig(image_size=32, patch=8, width=128, depth=2, heads=2, **kw)
+    vit = ViT(config).eval()
+    with torch.no_grad():  # random, non-trivial values everywhere (LayerScale and norms too)
+        for p in vit.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    return vit
+
+
+def dinov3_official(vit: ViT) -> dict:
+    state = {k: v.clone() for k, v in vit.state_dict().items()}
+    state["rope_embed.periods"] = state.pop("rope.periods")
+    state["mask_token"] = torch.zeros(1, vit.width)
+    for n in range(vit.config.depth):
+        mask = torch.ones(3 * vit.width)
+        mask[vit.width: 2 * vit.width] = 0
+        state[f"blocks.{n}.attn.qkv.bias_mask"] = mask
+        state[f"blocks.{n}.attn.qkv.bias"][vit.width: 2 * vit.width] = 7.0  # masked out: must not matter
+    return state
+
+
+def test_dinov3_checkpoints_load_in_the_official_and_the_hugging_face_layouts(tmp_path):
+    vit = small_vit(registers=4, layerscale=1e-5, eps=1e-5, position="rope")
+    with torch.no_grad():  # DINOv3 has no key bias (its checkpoint masks it out)
+        for block in vit.blocks:
+            block.attn.qkv.bias[vit.width: 2 * vit.width] = 0
+    images = torch.rand(2, 3, 32, 32)
+    with torch.no_grad():
+        want_cls, want_patches = vit(images)
+    official = dinov3_official(vit)
+    torch.save({"model": official}, tmp_path / "dinov3.pth")
+    loaded = load_vision(tmp_path / "dinov3.pth", image_size=32).eval()
+    assert (loaded.config.registers, loaded.config.position, loaded.config.depth) == (4, "rope", 2)
+    with torch.no_grad():
+        cls, patches = loaded(images)
+    assert torch.allclose(cls, want_cls, atol=1e-5) and torch.allclose(patches, want_patches, atol=1e-5)
+
+    hf, w = {}, vit.width
+    s = vit.state_dict()
+    hf.update({"embeddings.cls_token": s["cls_token"], "embeddings.register_tokens": s["storage_tokens"],
+               "embeddings.mask_token": torch.zeros(1, 1, w), "embeddings.patch_embeddings.weight":
+               s["patch_embed.proj.weight"], "embeddings.patch_embeddings.bias": s["patch_embed.proj.bias"],
+               "norm.weight": s["norm.weight"], "norm.bias": s["norm.bias"]})
+    for n in range(2):
+        b, a = f"blocks.{n}.", f"layer.{n}."
+        q, k, v = s[b + "attn.qkv.weight"].chunk(3)
+        qb, _, vb = s[b + "attn.qkv.bias"].chunk(3)
+        hf.update({a + "attention.q_proj.weight": q, a + "attention.k_proj.weight": k,
+                   a + "attention.v_proj.weight": v, a + "attention.q_proj.bias": qb, a + "attention.v_proj.bias": vb,
+                   a + "attention.o_proj.weight": s[b + "attn.proj.weight"],
+                   a + "attention.o_proj.bias": s[b + "attn.proj.bias"],
+                   a + "layer_scale1.lambda1": s[b + "ls1.gamma"], a + "layer_scale2.lambda1": s[b + "ls2.gamma"]})
+        for theirs, mine in (("mlp.up_proj", "mlp.fc1"), ("mlp.down_proj", "mlp.fc2"), ("norm1", "norm1"),
+                             ("norm2", "norm2")):
+            hf[a + theirs + ".weight"], hf[a + theirs + ".bias"] = s[b + mine + ".weight"], s[b + mine + ".bias"]
+    save_file({k: v.contiguous() for k, v in hf.items()}, str(tmp_path / "hf.safetensors"))
+    with torch.no_grad():
+        cls, _ = load_vision(tmp_path / "hf.safetensors", image_size=32).eval()(images)
+    assert torch.allclose(cls, want_cls, atol=1e-5)
+
+
+def clip_vision_hf(vit: ViT) -> dict:
+    s, w = vit.state_dict(), vit.width
+    out = {"vision_model.embeddings.class_embedding": s["cls_token"].view(w),
+           "vision_model.embeddings.patch_embedding.weight": s["patch_embed.proj.weight"],
+           "vision_model.embeddings.position_embedding.weight": s["pos_embed"][0],
+           "vision_model.pre_layrnorm.weight": s["pre_norm.weight"],
+           "vision_model.pre_layrnorm.bias": s["pre_norm.bias"],
+           "vision_model.post_layernorm.weight": s["norm.weight"], "vision_model.post_layernorm.bias": s["norm.bias"],
+           "visual_projection.weight": torch.zeros(16, w), "logit_scale": torch.tensor(2.0)}
+    for n in range(vit.config.depth):
+        b, a = f"blocks.{n}.", f"vision_model.encoder.layers.{n}."
+        for part in ("weight", "bias"):
+            for name, chunk in zip("qkv", s[b + f"attn.qkv.{part}"].chunk(3), strict=True):
+                out[a + f"self_attn.{name}_proj.{part}"] = chunk
+            for theirs, mine in (("self_attn.out_proj", "attn.proj"), ("mlp.fc1", "mlp.fc1"), ("mlp.fc2", "mlp.fc2"),
+                                 ("layer_norm1", "norm1"), ("layer_norm2", "norm2")):
+                out[a + f"{theirs}.{part}"] = s[b + f"{mine}.{part}"]
+    return out
+
+
+def test_clip_vision_weights_load_from_the_hugging_face_layout(tmp_path):
+    vit = small_vit(eps=1e-5, pre_norm=True, activation="quick_gelu", patch_bias=False, mean=CLIP_MEAN, std=CLIP_STD)
+    images = torch.rand(2, 3, 32, 32)
+    with torch.no_grad():
+        want, _ = vit(images)
+    save_file({k: v.contiguous() for k, v in clip_vision_hf(vit).items()}, str(tmp_path / "clip.safetensors"))
+    loaded = load_vision(tmp_path / "clip.safetensors").eval()
+    assert loaded.config.image_size == 32 and loaded.config.activation == "quick_gelu"  # read from the tensors
+    with torch.no_grad():
+        got, _ = loaded(images)
+    assert torch.allclose(got, want, atol=1e-5)
+    save_file({"something.else": torch.zeros(3)}, str(tmp_path / "other.safetensors"))
+    with pytest.raises(WeightsError, match="other.safetensors|unrecognised"):
+        load_vision(tmp_path / "other.safetensors")
+
+
+def test_rope_scores_depend_on_relative_position_only():
+    rope = Rope2D(head_dim=16, base=100.0, prefix=0)
+    sin, cos = rope.angles(4, 4)
+    torch.manual_seed(1)
+    q, k = torch.randn(16), torch.randn(16)
+
+    def score(i, j):  # patch i's query against patch j's key
+        qs, ks = q.expand(16, 16).clone(), k.expand(16, 16).clone()
+        return (rope.rotate(qs, sin, cos)[i] @ rope.rotate(ks, sin, cos)[j]).item()
+
+    assert score(0, 5) == pytest.approx(score(5, 10), abs=1e-4)  # the same (1 row, 1 column) step
+    assert score(0, 5) != pytest.approx(score(0, 6), abs=1e-3)
+    assert torch.allclose(rope.rotate(q.expand(16, 16), sin, cos).norm(dim=-1), q.norm().expand(16))
+
+
+def tiny_clip_folder(tmp_path, width=64):
+    chars = list(byte_characters().values())
+    vocab = chars + [c + "</w>" for c in chars]
+    merges = [("t", "h"), ("th", "e</w>"), ("c", "a"), ("ca", "t</w>")]
+    vocab += ["".join(m) for m in merges] + ["<|startoftext|>", "<|endoftext|>"]
+    (tmp_path / "vocab.json").write_text(json.dumps({t: i for i, t in enumerate(vocab)}))
+    (tmp_path / "merges.txt").write_text("#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n")
+    torch.manual_seed(0)
+    n, s = len(vocab), {}
+    s["text_model.embeddings.token_embedding.weight"] = torch.randn(n, width) * 0.1
+    s["text_model.embeddings.position_embedding.weight"] = torch.randn(77, width) * 0.1
+    for part, shape in (("weight", (width, width)), ("bias", (width,))):
+        for proj in ("q_proj", "k_proj", "v_proj", "out_proj"):
+            s[f"text_model.encoder.layers.0.self_attn.{proj}.{part}"] = torch.randn(shape) * 0.1
+    s["text_model.encoder.layers.0.mlp.fc1.weight"] = torch.randn(4 * width, width) * 0.1
+    s["text_model.encoder.layers.0.mlp.fc1.bias"] = torch.zeros(4 * width)
+    s["text_model.encoder.layers.0.mlp.fc2.weight"] = torch.randn(width, 4 * width) * 0.1
+    s["text_model.encoder.layers.0.mlp.fc2.bias"] = torch.zeros(width)
+    for norm in ("encoder.layers.0.layer_norm1", "encoder.layers.0.layer_norm2", "final_layer_norm"):
+        s[f"text_model.{norm}.weight"], s[f"text_model.{norm}.bias"] = torch.ones(width), torch.zeros(width)
+    s["text_projection.weight"] = torch.randn(32, width) * 0.1
+    save_file(s, str(tmp_path / "model.safetensors"))
+    return vocab
+
+
+def test_clip_bpe_and_text_encoder_from_a_local_folder(tmp_path):
+    vocab = tiny_clip_folder(tmp_path)
+    ids = {t: i for i, t in enumerate(vocab)}
+    tok = ClipTokenizer.from_folder(tmp_path)
+    assert tok.encode("The  CAT!") == [ids["the</w>"], ids["cat</w>"], ids["!</w>"]]
+    assert tok.encode("tea") == [ids["t"], ids["e"], ids["a</w>"]]  # no merge applies
+    text = load_clip_text(tmp_path)
+    a, b = text(["the cat", "the cat and more words"]), text(["the cat"])
+    assert a.shape == (2, 32) and torch.allclose(a[0], b[0], atol=1e-6)  # causal: padding never leaks back
+    assert not torch.allclose(a[0], a[1])
+
+
+def test_compose_prompt_drops_operator_and_subtask_at_their_rates():
+    rng = np.random.default_rng(0)
+    prompts = [compose_prompt("fold", "op-1", "grasp", rng, 0.2, 0.2) for _ in range(10_000)]
+    assert abs(np.mean(["operator: op-1" in p for p in prompts]) - 0.2) < 0.02
+    assert abs(np.mean(["subtask: grasp" in p for p in prompts]) - 0.2) < 0.02
+    assert all("subtask" not in compose_prompt("fold", "op-1", "", rng, 1.0, 1.0) for _ in range(10))
+
+
+def micro_policy(**kw) -> ABCPolicy:
+    torch.manual_seed(0)
+    config = PolicyConfig(vision=ViTConfig(image_size=32, patch=16, width=32, depth=1, heads=2),
+                          head=HeadConfig(64, 2, 4), text_dim=32, chunk=8, max_prefix=3, **kw)
+    return ABCPolicy(config)
+
+
+def batch(b=4, chunk=8):
+    g = torch.Generator().manual_seed(3)
+    return {"images": torch.randint(0, 255, (b, 3, 3, 32, 32), dtype=torch.uint8, generator=g),
+            "state": torch.randn(b, 14, generator=g), "actions": torch.randn(b, chunk, 14, generator=g),
+            "action_is_pad": torch.zeros(b, chunk, dtype=torch.bool), "prompt": ["task"] * b,
+            "operator_id": ["op"] * b, "subtask": [""] * b}
+
+
+def test_rtc_prefix_tokens_get_time_zero_and_clean_actions(monkeypatch):
+    policy = micro_policy()
+    seen = {}
+    original = policy.velocity
+
+    def spy(x_t, t, cond):
+        seen["x_t"], seen["t"] = x_t.detach(), t.detach()
+        return original(x_t, t, cond)
+
+    monkeypatch.setattr(policy, "velocity", spy)
+    data = batch(b=64)
+    policy.loss(data, torch.Generator().manual_seed(0))
+    t, x_t, a = seen["t"], seen["x_t"], data["actions"]
+    prefix = (t == 0).sum(1)
+    assert set(prefix.tolist()) == {0, 1, 2, 3}  # d drawn from 0..max_prefix
+    for i, d in enumerate(prefix.tolist()):
+        assert (t[i, d:] == t[i, d]).all() and t[i, d] > 0  # one flow time for the postfix
+        assert (x_t[i, :d] - a[i, :d]).abs().max() < 0.3 if d else True  # clean plus 0.05 noise
+
+
+def test_flow_matching_learns_a_chunk_and_the_sampler_pins_the_prefix():
+    policy = micro_policy(conditioning="adaln", p_drop_proprio=0.0)
+    data = batch()
+    opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+
+    def action_error():
+        with torch.no_grad():
+            cond = policy.encode(data["images"], data["state"], data["prompt"])
+            return (policy.sample(cond, generator=torch.Generator().manual_seed(1)) - data["actions"]).norm(
+                dim=-1).mean().item()
+
+    before = action_error()
+    for _ in range(200):
+        loss = policy.loss(data, g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = action_error()
+    assert after < 0.35 * before, (before, after)  # 10 Euler steps from noise land near the true chunks
+    with torch.no_grad():
+        cond = policy.encode(data["images"], data["state"], data["prompt"])
+        prefix = torch.randn(4, 3, 14)
+        assert torch.equal(policy.sample(cond, prefix)[:, :3], prefix)
+
+
+def test_config_round_trips_through_json():
+    config = replace(preset("tiny"), conditioning="adaln")
+    assert PolicyConfig.from_json(json.loads(json.dumps(config.to_json()))) == config
+    with pytest.raises(ValueError, match="conditioning"):
+        PolicyConfig(conditioning="film")
