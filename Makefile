@@ -29,3 +29,4 @@ test: $(BIN)/.installed system
 bench: $(BIN)/.installed system
 	$(BIN)/python -m bench.reencode
 	$(BIN)/python -m bench.frame_access
+	$(BIN)/python -m bench.sim

@@ -65,13 +65,14 @@ def demo_data(task: str = TASK_OPT, episodes: int = typer.Option(50, "--episodes
 def render(task: str = TASK_OPT, seed: int = typer.Option(0, "--seed"),
            out: Path = typer.Option(Path("rollout.mp4"), "--out"),
            style: str = typer.Option("careful", "--style", help="operator style: careful, fast or sloppy"),
+           strip: Path | None = typer.Option(None, "--strip", help="also a PNG strip of six moments"),
            option: list[str] = OPTION_OPT, image_size: int = SIZE_OPT, profile: str = PROFILE_OPT) -> None:
     """Render the expert's rollout: the three views side by side with the score, as an MP4."""
     from abc_core.sim.demos import render_rollout
 
     options = task_options(option)
     _checked(task, options)
-    info = render_rollout(task, seed, out, style, image_size, profile, **options)
+    info = render_rollout(task, seed, out, style, image_size, profile, strip, **options)
     r = info.rubric
     console.print(f"{out}: {info.step} steps ({info.time_s:.1f} s), score {r.score}/{r.max_score}, "
                   f"strict success {r.strict_success}")

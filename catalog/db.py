@@ -277,3 +277,41 @@ class Catalog:
         for r in rows:
             r["subtasks"] = tuple(map(tuple, r["subtasks"] or ()))
         return rows
+
+    # -- training -------------------------------------------------------------------------------------------------
+    def record_run(self, run_id: str, kind: str, config: dict, run_dir: str, parent: str | None = None,
+                   selection: dict | None = None) -> None:
+        """Start (or restart, on resume) a training run."""
+        with self.writer() as con:
+            con.execute("""
+                INSERT INTO runs (run_id, kind, parent, config, selection, run_dir, status)
+                VALUES (?, ?, ?, ?, ?, ?, 'running')
+                ON CONFLICT (run_id) DO UPDATE SET status = 'running', updated_at = now()""",
+                        [run_id, kind, parent, json.dumps(config), json.dumps(selection), run_dir])
+
+    def finish_run(self, run_id: str, status: str = "finished") -> None:
+        with self.writer() as con:
+            con.execute("UPDATE runs SET status = ?, updated_at = now() WHERE run_id = ?", [status, run_id])
+
+    def record_metrics(self, run_id: str, step: int, metrics: dict[str, float]) -> None:
+        with self.writer() as con:
+            con.executemany("INSERT OR REPLACE INTO train_metrics VALUES (?, ?, ?, ?)",
+                            [[run_id, step, k, float(v)] for k, v in metrics.items()])
+
+    def record_checkpoint(self, checkpoint_id: str, run_id: str, step: int, preset: str, conditioning: str,
+                          path: str, parent: str | None, mixture: dict | None, metrics: dict) -> None:
+        with self.writer() as con:
+            con.execute("INSERT OR REPLACE INTO checkpoints (checkpoint_id, run_id, parent, step, preset, conditioning,"
+                        " mixture, metrics, path) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        [checkpoint_id, run_id, parent, step, preset, conditioning, json.dumps(mixture),
+                         json.dumps(metrics), path])
+
+    def prune_checkpoint(self, checkpoint_id: str) -> None:
+        with self.writer() as con:
+            con.execute("UPDATE checkpoints SET path = NULL WHERE checkpoint_id = ?", [checkpoint_id])
+
+    def checkpoint(self, checkpoint_id: str) -> dict:
+        rows = self.rows("SELECT * FROM checkpoints WHERE checkpoint_id = ?", [checkpoint_id])
+        if not rows:
+            raise KeyError(f"no checkpoint {checkpoint_id!r} in the catalog")
+        return rows[0]

@@ -49,18 +49,25 @@ def test_placement_is_seeded_and_plates_rest_flat(dishrack):
 def test_plates_standing_in_the_slots_score_in_rack_and_placed(dishrack):
     task, station = dishrack
     task.reset(station, seed=0, joints14=HOME)
-    on_edge = np.empty(4)
-    mujoco.mju_axisAngle2Quat(on_edge, np.array([0, 1.0, 0]), np.pi / 2)  # face normal along x, across the slot
-    set_free_pose(station, "plate0", task.slot_centre(station, "left") + [0, 0, 0.01], on_edge)
-    # the other plate lies flat across the tines: on the rack, but not in it
+    # a plate lying flat across the tines is on the rack, but not in it
     set_free_pose(station, "plate1", task.rack_centre(station) + [0, 0, 0.16])
+    settle(task, station, 1.5)
+    assert task.rubric(station).score == 0 and "rack" in task.touching(station, 1)
+    on_edge = np.empty(4)
+    mujoco.mju_quatZ2Vec(on_edge, np.array([0, 1.0, 0]))  # face normal along y, across the slot
+    for i, side in enumerate(SIDES):
+        set_free_pose(station, f"plate{i}", task.slot_centre(station, side) + [0, 0, 0.01], on_edge)
     settle(task, station, 1.5)
     r = task.rubric(station)
     assert r.items == {"plate0 picked up": 0, "plate0 in rack": 1, "plate0 placed correctly": 1,
-                       "plate1 picked up": 0, "plate1 in rack": 0, "plate1 placed correctly": 0}
-    set_free_pose(station, "plate1", task.slot_centre(station, "right") + [0, 0, 0.01], on_edge)
+                       "plate1 picked up": 0, "plate1 in rack": 1, "plate1 placed correctly": 1}
+    # one knocked over in its slot: still in the rack, no longer placed correctly
+    tilted = np.empty(4)
+    mujoco.mju_quatZ2Vec(tilted, np.array([0, 1.0, 1.0]) / np.sqrt(2))
+    set_free_pose(station, "plate1", task.slot_centre(station, "right") + [0, 0, 0.01], tilted)
     settle(task, station, 1.5)
-    assert task.rubric(station).score == 4
+    r = task.rubric(station)
+    assert r.items["plate1 in rack"] == 1 and r.items["plate1 placed correctly"] == 0 and r.score == 3
 
 
 def test_a_plate_picked_up_then_dropped_on_the_table_scores_only_picked_up(dishrack):
@@ -70,31 +77,31 @@ def test_a_plate_picked_up_then_dropped_on_the_table_scores_only_picked_up(dishr
     lifted = False
     for action, label in demonstrate(task, driver):
         if lifted and label != "lift":
-            break  # the plate is up in the hand: the operator lets go here instead
+            break  # the plate is up in the hand: the operator lets go here instead of carrying it to the rack
         lifted = label == "lift"
         station.step(action)
         task.observe(station)
-    held = next(i for i in range(2) if task.rubric(station).items[f"plate{i} picked up"])
-    side = SIDES[0] if task.plate(station, held)[0][1] > CENTRE_Y else SIDES[1]
+    assert task.rubric(station).items["plate0 picked up"] == 1  # the left arm goes first
     let_go = driver.command.copy()
-    let_go[6 if side == "left" else 13] = 1.0
+    let_go[6] = 1.0
     settle(task, station, 2.0, let_go)
-    assert task.plate(station, held)[0][2] < 0.06  # back on the table
+    assert task.plate(station, 0)[0][2] < 0.06  # back on the table
     r = task.rubric(station)
-    assert r.score == 1 and r.items[f"plate{held} picked up"] == 1
+    assert r.score == 1 and r.items["plate0 picked up"] == 1
 
 
-@pytest.mark.xfail(strict=True, reason="the demonstrator loses the plate from its rim pinch when lifting it clear "
-                   "of the table, and the plate-on-edge hand pose reaches joint4's limit above 0.2 m")
-def test_the_expert_loads_both_plates():
+@pytest.mark.parametrize("name, seed", [("careful", 0), ("fast", 0), ("sloppy", 0)])
+def test_the_expert_loads_both_plates(name, seed):
     task = Dishrack()
     station = task.make_station()
-    task.reset(station, 0, HOME)
-    driver = Driver(station, style("careful"), np.random.default_rng(0))
-    steps = 0
-    for action, _ in demonstrate(task, driver):
+    task.reset(station, seed, HOME)
+    driver = Driver(station, style(name), np.random.default_rng(seed))
+    labels = []
+    for action, label in demonstrate(task, driver):
         station.step(action)
         task.observe(station)
-        steps += 1
-    assert steps / 30 < task.time_limit_s
+        labels.append(label)
+    assert len(labels) / 30 < task.time_limit_s
+    assert {"reach plate", "grasp", "lift", "move over rack", "insert", "release", "return home"} <= set(labels)
+    assert np.allclose(station.state()[:6], HOME[:6], atol=0.05)  # back home
     assert task.rubric(station).strict_success

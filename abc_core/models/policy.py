@@ -39,6 +39,9 @@ class PolicyConfig:
     p_operator: float = 0.2  #: conditioning dropout: operator id appended to the prompt with this probability
     p_subtask: float = 0.2  #: subtask appended (where annotated)
     p_drop_proprio: float = 0.1
+    vision_weights: str | None = None  #: DINOv3 or CLIP weights file the vision encoder starts from
+    text_weights: str | None = None  #: a CLIP folder (weights, vocab.json, merges.txt); None: the built-in encoder
+    text_dims: tuple[int, int, int, int] | None = None  #: CLIP text (vocab, width, depth, context), once loaded
 
     def __post_init__(self):
         if self.conditioning not in CONDITIONINGS:
@@ -52,7 +55,8 @@ class PolicyConfig:
     @classmethod
     def from_json(cls, d: dict) -> PolicyConfig:
         vision = {k: tuple(v) if isinstance(v, list) else v for k, v in d["vision"].items()}  # JSON has no tuples
-        return cls(**{**d, "vision": ViTConfig(**vision), "head": HeadConfig(**d["head"])})
+        dims = tuple(d["text_dims"]) if d.get("text_dims") else None
+        return cls(**{**d, "vision": ViTConfig(**vision), "head": HeadConfig(**d["head"]), "text_dims": dims})
 
 
 #: Action-head sizes; with the ViT-B backbone these are the paper's S, B, L and xL (see README: model sizes).
@@ -156,6 +160,11 @@ class ABCPolicy(nn.Module):
         return self.head(x_t, t, cond.vector, cond.memory)
 
     # -- training -----------------------------------------------------------------------------------------------
+    def forward(self, batch: dict, generator: torch.Generator | None = None,
+                rng: np.random.Generator | None = None) -> torch.Tensor:
+        """The training loss (what DistributedDataParallel wraps)."""
+        return self.loss(batch, generator, rng)
+
     def loss(self, batch: dict, generator: torch.Generator | None = None, rng: np.random.Generator | None = None
              ) -> torch.Tensor:
         """Flow-matching loss with training-time RTC on a batch from `ChunkDataset`."""
@@ -204,6 +213,31 @@ class ABCPolicy(nn.Module):
         if d:
             x[:, :d] = prefix
         return x
+
+
+def build_policy(config: PolicyConfig, tokenizer_dir: str | None = None) -> ABCPolicy:
+    """A policy for `config`. Fresh (no `tokenizer_dir`): the vision and text encoders start from their weight
+    files when named, and the returned policy's config records the architecture read from them. From a
+    checkpoint (`tokenizer_dir` holds its CLIP vocabulary): the same architecture, weights loaded by the caller."""
+    from abc_core.models.text import ClipText, ClipTokenizer, load_clip_text
+    from abc_core.models.weights import load_vision
+
+    vision = text = None
+    if tokenizer_dir is None:
+        if config.vision_weights:
+            vision = load_vision(config.vision_weights, config.vision.image_size)
+            config = replace(config, vision=vision.config)
+        if config.text_weights:
+            text = load_clip_text(config.text_weights)
+            config = replace(config, text_dim=text.out_dim, text_dims=(
+                text.embed.num_embeddings, text.embed.embedding_dim, len(text.blocks), text.position.shape[1]))
+    elif config.text_dims:
+        from pathlib import Path
+
+        vocab, width, depth, context = config.text_dims
+        text = ClipText(ClipTokenizer.from_folder(Path(tokenizer_dir), context), vocab, width, depth,
+                        config.text_dim, context)
+    return ABCPolicy(config, vision, text)
 
 
 def count_parameters(module: nn.Module) -> int:

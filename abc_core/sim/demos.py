@@ -113,8 +113,8 @@ def generate(task: str, episodes: int, out: Path, operators: int = len(STYLES), 
 
 
 def render_rollout(task: str, seed: int, path: Path, style_name: str = "careful", image_size: int = 224,
-                   render_profile: str = "fast", **task_options) -> StepInfo:
-    """The expert's rollout as an MP4 (three views, score overlaid), for a look."""
+                   render_profile: str = "fast", strip: Path | None = None, **task_options) -> StepInfo:
+    """The expert's rollout as an MP4 (three views, score overlaid), for a look; `strip`: also a PNG strip."""
     env = make_env(task, seed, render_profile, image_size, **task_options)
     video = RolloutVideo(path)
     try:
@@ -124,4 +124,6 @@ def render_rollout(task: str, seed: int, path: Path, style_name: str = "careful"
     finally:
         video.close()
         env.close()
+    if strip is not None:
+        video.write_strip(strip)
     return info

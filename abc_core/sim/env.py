@@ -81,18 +81,31 @@ def side_by_side(images: dict[str, np.ndarray], caption: str = "") -> np.ndarray
 
 
 class RolloutVideo:
-    """An MP4 of a rollout: the three views side by side, the score and time overlaid."""
+    """An MP4 of a rollout: the three views side by side, the score and time overlaid. `strip` also keeps a
+    frame every half second, for a PNG strip of the rollout (`write_strip`)."""
 
     def __init__(self, path: Path, encoder: EncoderSettings = EncoderSettings(crf=23, threads=1)):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = VideoWriter(self.path, encoder)
+        self.keyframes: list[np.ndarray] = []
 
     def add(self, images: dict[str, np.ndarray], info: StepInfo | None = None) -> None:
         caption = ""
         if info is not None:
             caption = f"{info.rubric.score}/{info.rubric.max_score}  {info.time_s:5.1f} s"
-        self._writer.write(side_by_side(images, caption))
+        frame = side_by_side(images, caption)
+        if self._writer.count % (layout.FPS // 2) == 0:
+            self.keyframes.append(frame)
+        self._writer.write(frame)
 
     def close(self) -> int:
         return self._writer.close()
+
+    def write_strip(self, path: Path, frames: int = 6) -> None:
+        """`frames` moments of the rollout, evenly spaced, stacked top to bottom in one PNG."""
+        picks = np.linspace(0, len(self.keyframes) - 1, min(frames, len(self.keyframes))).round().astype(int)
+        strip = np.concatenate([self.keyframes[i] for i in picks], axis=0)
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(path), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"{path}: could not write the PNG strip")

@@ -22,8 +22,11 @@ PAD_BEHIND_TCP = 0.024  # the pads' centre lies this far behind the tool point, 
 FORWARD, BACK = np.radians(25), np.radians(115)  # the tilts (from forward-horizontal, down) a quarter turn joins
 MAX_YAW = np.radians(55)  # how far the hand turns from the direction out of the arm's base
 GRIP_UPSIDE_DOWN = 0.035  # pads' centre above the table on the upside-down mug (from its rim)
-GRIP_LYING = 0.055  # pads' centre from the bottom along the lying mug's axis
+# pads' centre from the bottom along the lying mug's axis, near its middle so it does not swing in the grip; a
+# hand leaning back over the mug grips it nearer the rim, for its palm to pass over the handle
+GRIP_LYING = {"forward": 0.055, "back": 0.066}
 LIFT = 0.1
+HOVER = 0.06
 APPROACH = 0.08  # the last stretch before a grasp is straight along the tool's axis
 FUMBLE_SHORT = 0.085  # the fingertips stop this far short of the mug's centre, in the air
 TRIES = 5  # quarter turns per mug, two of them needed
@@ -75,14 +78,17 @@ def demonstrate(task: Mugs, driver: Driver) -> Iterator[Step]:
             yield from driver.move("grasp", 0.6, {side: tool_at(off, start)})
             yield from driver.move("grasp", 0.4, grip={side: 0.0})
             yield from driver.move("regrasp", 0.5, {side: tool_at(off - APPROACH * approach, start)}, {side: 1.0})
-        yield from driver.move("reach mug", 1.2, {side: tool_at(pads - APPROACH * approach, start)}, {side: 1.0})
+        above = pads - APPROACH * approach
+        # come down onto the line of approach from above: the hand may be turning over from the other side
+        yield from driver.move("reach mug", 0.9, {side: tool_at(above + np.r_[0, 0, HOVER], start)}, {side: 1.0})
+        yield from driver.move("reach mug", 0.5, {side: tool_at(above, start)})
         yield from driver.move("grasp", 0.7, {side: tool_at(pads, start)})
         yield from driver.hold("grasp", style.settle_s)
         yield from driver.move("grasp", 0.4, grip={side: 0.0})
         yield from driver.hold("grasp", style.settle_s / 2)
         lifted = pads + np.r_[0, 0, LIFT]
         yield from driver.move("lift", 0.8, {side: tool_at(lifted, start)})
-        if task.lowest_point(station, i) < 0.5 * LIFT:
+        if task.lowest_point(station, i) < 0.2 * LIFT or not task.touching_pads(station, i, (side,)):
             yield from driver.move("regrasp", 0.4, grip={side: 1.0})
             return
         yield from driver.move(label, 1.5, {side: tool_at(lifted, end)})
@@ -107,8 +113,9 @@ def demonstrate(task: Mugs, driver: Driver) -> Iterator[Step]:
             else:  # lying: grip it across its body and stand it on its bottom
                 forward = outward(axis, BASE[side], bottom)
                 sense = 1 if axis @ forward > 0 else -1
-                pads = bottom + GRIP_LYING * axis
                 tilts = (BACK, FORWARD) if sense > 0 else (FORWARD, BACK)
-                yield from quarter_turn(i, side, pads, forward, tilts, GRIP_LYING + 0.004, "flip")
+                grip = GRIP_LYING["back" if sense > 0 else "forward"]
+                pads = bottom + grip * axis
+                yield from quarter_turn(i, side, pads, forward, tilts, grip + 0.004, "flip")
         yield from driver.home("return home", 1.2, (side,))
     yield from driver.home("return home", 0.5)

@@ -12,25 +12,25 @@ from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose
 PLATES = 2
 # A plate: a thin disc with a raised lip round its edge, standing on a foot so that a finger fits under the rim.
 PLATE_RADIUS, PLATE_HALF_THICKNESS = 0.085, 0.004
-LIP_HEIGHT, LIP_WIDTH, LIP_SEGMENTS = 0.008, 0.014, 16
-FOOT_RADIUS, FOOT_HEIGHT = 0.035, 0.03
+LIP_HEIGHT, UNDER_HEIGHT, LIP_WIDTH, LIP_SEGMENTS = 0.018, 0.004, 0.014, 16  # the rim above and below the disc
+FOOT_RADIUS, FOOT_HEIGHT = 0.035, 0.034
 PLATE_REST_Z = TABLE_TOP + FOOT_HEIGHT + PLATE_HALF_THICKNESS  # the disc's centre when lying flat
-RIM_THICKNESS = 2 * PLATE_HALF_THICKNESS + LIP_HEIGHT  # what the fingers pinch
+RIM_THICKNESS = 2 * PLATE_HALF_THICKNESS + LIP_HEIGHT + UNDER_HEIGHT  # what the fingers pinch
 # The rack: a base with three rows of tines along x; a plate stands between two rows (its face normal along y),
 # its edge cradled by two rails across the slots so it cannot roll. The slots are open at their ends.
 RACK_CENTRE = (0.45, CENTRE_Y)
-RACK_HALF = (0.1, 0.085, 0.005)
+RACK_HALF = (0.1, 0.095, 0.005)
 RACK_TOP = TABLE_TOP + 2 * RACK_HALF[2]
-TINE_ROWS_Y = (-0.065, 0.0, 0.065)
+TINE_ROWS_Y = (-0.085, 0.0, 0.085)
 TINES_X = (-0.09, -0.045, 0.0, 0.045, 0.09)
 TINE_RADIUS, TINE_HEIGHT = 0.004, 0.1
-SLOTS_Y = (0.0325, -0.0325)  # slot centres from the rack's centre: the left arm's slot, the right arm's
-SLOT_HALF_WIDTH = 0.0325 - TINE_RADIUS  # clear half width between two tine rows
+SLOTS_Y = (0.0425, -0.0425)  # slot centres from the rack's centre: the left arm's slot, the right arm's
+SLOT_HALF_WIDTH = 0.0425 - TINE_RADIUS  # clear half width between two tine rows
 RAIL_RADIUS, RAILS_X = 0.006, (-0.04, 0.04)
 # plates start flat on each arm's side, close enough to its base to be tipped up on edge: polar ranges about the
 # base (distance, bearing towards the centre line)
 SPAWN_DISTANCE = (0.33, 0.365)
-SPAWN_BEARING = (np.radians(3), np.radians(16))
+SPAWN_BEARING = (np.radians(3), np.radians(15))
 BASES_Y = (0.0, 2 * CENTRE_Y)
 RACK_JITTER = (0.015, 0.01)
 LIFTED = 0.03  #: how far (m) above its resting height a plate counts as picked up
@@ -68,16 +68,18 @@ class Dishrack(SimTask):
             plate.add_freejoint(name=f"plate{i}")
             look = dict(rgba=[0.95, 0.95, 0.9, 1] if i == 0 else [0.7, 0.85, 0.95, 1], friction=[1.0, 0.05, 0.001],
                         condim=4)
-            plate.add_geom(type=cyl, size=[PLATE_RADIUS, PLATE_HALF_THICKNESS, 0], mass=0.12, **look)
-            plate.add_geom(type=cyl, size=[FOOT_RADIUS, FOOT_HEIGHT / 2, 0], mass=0.03,
+            plate.add_geom(type=cyl, size=[PLATE_RADIUS, PLATE_HALF_THICKNESS, 0], mass=0.09, **look)
+            plate.add_geom(type=cyl, size=[FOOT_RADIUS, FOOT_HEIGHT / 2, 0], mass=0.02,
                            pos=[0, 0, -PLATE_HALF_THICKNESS - FOOT_HEIGHT / 2], **look)
-            # the lip as box segments: box-box contacts give the pads several points to pinch
+            # the rim as box segments above and below the disc: box-box contacts give the pads several points
             ring = PLATE_RADIUS - LIP_WIDTH / 2
             for k in range(LIP_SEGMENTS):
                 a = 2 * np.pi * k / LIP_SEGMENTS
-                plate.add_geom(type=box, size=[LIP_WIDTH / 2, 1.04 * np.pi * ring / LIP_SEGMENTS, LIP_HEIGHT / 2],
-                               pos=[ring * np.cos(a), ring * np.sin(a), PLATE_HALF_THICKNESS + LIP_HEIGHT / 2],
-                               quat=[np.cos(a / 2), 0, 0, np.sin(a / 2)], mass=0.05 / LIP_SEGMENTS, **look)
+                for height, z, mass in ((LIP_HEIGHT, PLATE_HALF_THICKNESS + LIP_HEIGHT / 2, 0.03),
+                                        (UNDER_HEIGHT, -PLATE_HALF_THICKNESS - UNDER_HEIGHT / 2, 0.01)):
+                    plate.add_geom(type=box, size=[LIP_WIDTH / 2, 1.04 * np.pi * ring / LIP_SEGMENTS, height / 2],
+                                   pos=[ring * np.cos(a), ring * np.sin(a), z],
+                                   quat=[np.cos(a / 2), 0, 0, np.sin(a / 2)], mass=mass / LIP_SEGMENTS, **look)
 
     def place(self, station: Station, rng: np.random.Generator) -> None:
         rack = station.model.body("rack").mocapid[0]

@@ -88,6 +88,7 @@ class Mugs(SimTask):
         return float(min(bottom[2], bottom[2] + MUG_HEIGHT * axis[2]) - spread - TABLE_TOP)
 
     def touching_pads(self, station: Station, i: int, sides=SIDES) -> bool:
+        """Whether any grip pad of `sides` is in contact with mug `i`."""
         model, data = station.model, station.data
         mug = model.body(f"mug{i}").id
         pads = {model.geom(f"{side}_{finger}_pad").id for side in sides for finger in ("tip_left", "tip_right")}

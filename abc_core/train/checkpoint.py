@@ -1,0 +1,82 @@
+"""Checkpoints: one folder per saved step, written atomically (temp folder, then rename):
+
+    <run_dir>/checkpoints/step_<step>/
+        model.safetensors   the policy's weights
+        config.json         policy config, run id, step, parent, metrics at this step
+        norm_stats.json     the normalization the policy was trained with (what the runner must use)
+        trainer.pt          optimizer, scheduler, RNG states and data position: exact resume
+        vocab.json merges.txt   the CLIP tokenizer, when the text encoder is CLIP's
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from abc_core.data.norm import NormStats
+from abc_core.models.policy import ABCPolicy, PolicyConfig, build_policy
+
+
+def step_dir(run_dir: Path, step: int) -> Path:
+    return Path(run_dir) / "checkpoints" / f"step_{step:07d}"
+
+
+def save_checkpoint(folder: Path, policy: ABCPolicy, meta: dict, norm_stats: Path, trainer: dict | None) -> Path:
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{folder.name}-", dir=folder.parent))
+    try:
+        state = {k: v.detach().contiguous().cpu() for k, v in policy.state_dict().items()}
+        save_file(state, str(tmp / "model.safetensors"))
+        (tmp / "config.json").write_text(json.dumps({**meta, "policy": policy.config.to_json()}, indent=1))
+        shutil.copyfile(norm_stats, tmp / "norm_stats.json")
+        if policy.config.text_weights:
+            for name in ("vocab.json", "merges.txt"):
+                source = Path(policy.config.text_weights) / name
+                shutil.copyfile(source if source.is_file() else Path(meta["tokenizer_dir"]) / name, tmp / name)
+        if trainer is not None:
+            torch.save(trainer, tmp / "trainer.pt")
+        if folder.exists():
+            shutil.rmtree(folder)
+        os.rename(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder
+
+
+@dataclass
+class Checkpoint:
+    folder: Path
+    policy: ABCPolicy
+    norm: NormStats
+    meta: dict
+
+    @property
+    def step(self) -> int:
+        return int(self.meta["step"])
+
+
+def load_checkpoint(folder: str | Path, map_location: str = "cpu") -> Checkpoint:
+    """The policy, its norm stats and its metadata from a checkpoint folder."""
+    folder = Path(folder)
+    config_path = folder / "config.json"
+    if not config_path.is_file():
+        raise FileNotFoundError(f"{folder}: not a checkpoint (no config.json)")
+    meta = json.loads(config_path.read_text())
+    policy = build_policy(PolicyConfig.from_json(meta.pop("policy")), tokenizer_dir=str(folder))
+    policy.load_state_dict(load_file(str(folder / "model.safetensors"), device=map_location))
+    return Checkpoint(folder, policy, NormStats.load(folder / "norm_stats.json"), meta)
+
+
+def latest(run_dir: Path) -> Path | None:
+    """The newest complete checkpoint of a run that can be resumed from (it has trainer.pt)."""
+    folders = sorted((Path(run_dir) / "checkpoints").glob("step_*/trainer.pt"))
+    return folders[-1].parent if folders else None

@@ -1,0 +1,368 @@
+"""The training loop: AdamW (0.9, 0.95) with a separate vision LR scale, linear warmup then constant, grad-norm
+clipping, gradient accumulation, bf16 autocast where the device has it, optional torch.compile, and DDP when
+launched by torchrun (gloo on CPU, NCCL on GPUs). Offline metrics every `eval_every` steps go to the catalog,
+TensorBoard and metrics.jsonl; checkpoints every `checkpoint_every` steps and at the end keep the best k by val
+action error. A rerun of the same job resumes exactly where the last checkpoint left off: weights, optimizer,
+scheduler, RNG states and the position in the data order."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import random
+import shutil
+from collections.abc import Iterator
+from contextlib import nullcontext
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import ConcatDataset, DataLoader, Sampler
+from tqdm import tqdm
+
+from abc_core.data.augment import AugmentConfig
+from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef
+from abc_core.data.mixture import MixtureSampler, normalize_weights
+from abc_core.data.norm import NormStats
+from abc_core.models.policy import ABCPolicy, build_policy
+from abc_core.train.checkpoint import latest, load_checkpoint, save_checkpoint, step_dir
+from abc_core.train.config import TrainConfig, TrainJob
+
+log = logging.getLogger(__name__)
+EVAL_SEED = 1234
+
+
+class BatchStream(Sampler[list[int]]):
+    """This rank's micro-batches from an endless, seeded order of samples (epoch after epoch of the mixture's
+    draws), starting at global micro-batch `start`: the data position a resume continues from."""
+
+    def __init__(self, sizes: list[int], weights: list[float], micro_batch: int, start: int, seed: int, rank: int,
+                 world: int):
+        self.sizes, self.weights, self.micro_batch = sizes, weights, micro_batch
+        self.start, self.seed, self.rank, self.world = start, seed, rank, world
+        self.epoch_len = sum(sizes)
+
+    def order(self, epoch: int) -> np.ndarray:
+        sampler = MixtureSampler(self.sizes, self.weights, self.epoch_len, seed=self.seed)
+        sampler.set_epoch(epoch)
+        return sampler.global_order()[: self.epoch_len]
+
+    def __iter__(self) -> Iterator[list[int]]:
+        per_rank = self.micro_batch // self.world
+        epoch, cache = -1, None
+        g = self.start
+        while True:
+            first = g * self.micro_batch + self.rank * per_rank
+            picks = []
+            for k in range(first, first + per_rank):
+                if k // self.epoch_len != epoch:
+                    epoch = k // self.epoch_len
+                    cache = self.order(epoch)
+                picks.append(int(cache[k % self.epoch_len]))
+            yield picks
+            g += 1
+
+    def __len__(self) -> int:  # endless; DataLoader only asks when it is told nothing else
+        return 2**62
+
+
+def distributed() -> tuple[int, int, int]:
+    """(rank, local rank, world size), joining the process group torchrun set up the environment for."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")), world
+
+
+def pick_device(cfg: TrainConfig, local_rank: int) -> torch.device:
+    if cfg.device == "auto":
+        return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
+    return torch.device(cfg.device)
+
+
+def autocast(cfg: TrainConfig, device: torch.device):
+    bf16 = cfg.precision == "bf16" or (
+        cfg.precision == "auto" and device.type == "cuda" and torch.cuda.is_bf16_supported())
+    return torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else nullcontext()
+
+
+def param_groups(policy: ABCPolicy, cfg: TrainConfig) -> list[dict]:
+    """Vision encoder at lr × vision_lr_scale; no weight decay on biases, norms and embeddings (1-D tensors)."""
+    groups: dict[tuple[bool, bool], list] = {}
+    for name, p in policy.named_parameters():
+        if p.requires_grad:
+            groups.setdefault((name.startswith("vision."), p.ndim >= 2), []).append(p)
+    return [{"params": ps, "lr": cfg.lr * (cfg.vision_lr_scale if vision else 1.0),
+             "weight_decay": cfg.weight_decay if decay else 0.0, "name": f"{'vision' if vision else 'head'}"}
+            for (vision, decay), ps in groups.items()]
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def datasets(episodes: list[EpisodeRef], norm: NormStats, config: DataConfig,
+             mixture: dict[str, float] | None) -> tuple[ConcatDataset, list[int], list[float]]:
+    """The training set as one dataset per source dataset, with the mixture's weights (default: by steps)."""
+    names = sorted({e.dataset for e in episodes})
+    parts = [ChunkDataset([e for e in episodes if e.dataset == n], norm, config) for n in names]
+    sizes = [len(p) for p in parts]
+    if mixture:
+        unknown = set(mixture) - set(names)
+        if unknown:
+            raise ValueError(f"mixture names datasets with no selected episodes: {sorted(unknown)}")
+        w = normalize_weights({n: mixture.get(n, 0.0) for n in names})
+    else:
+        w = normalize_weights(dict(zip(names, sizes, strict=True)))
+    return ConcatDataset(parts), sizes, [w[n] for n in names]
+
+
+@torch.no_grad()
+def evaluate(policy: ABCPolicy, data: ChunkDataset, cfg: TrainConfig, device: torch.device) -> dict[str, float]:
+    """val loss (the training loss on held-out steps, fixed noise) and val action error (mean L2 over the chunk
+    between 10-step samples without a prefix and the true actions, in normalized units)."""
+    policy.eval()
+    size = max(1, cfg.batch_size // max(1, cfg.accumulate))
+    picks = np.linspace(0, len(data) - 1, min(len(data), size * cfg.val_batches)).astype(int)
+    generator = torch.Generator().manual_seed(EVAL_SEED)
+    rng = np.random.default_rng(EVAL_SEED)
+    losses, errors, weights = [], [], []
+    loader = DataLoader(torch.utils.data.Subset(data, picks.tolist()), batch_size=size)
+    for batch in loader:
+        batch = to_device(batch, device)
+        with autocast(cfg, device):
+            losses.append(policy.loss(batch, generator, rng).item())
+            cond = policy.encode(batch["images"], batch["state"], list(batch["prompt"]))
+            sampled = policy.sample(cond, generator=generator).float()
+        valid = ~batch["action_is_pad"]
+        l2 = (sampled - batch["actions"]).norm(dim=-1)
+        errors.append((l2 * valid).sum().item())
+        weights.append(valid.sum().item())
+    policy.train()
+    return {"val_loss": float(np.mean(losses)), "val_action_error": float(sum(errors) / max(1, sum(weights)))}
+
+
+def write_curves(run_dir: Path, history: list[dict]) -> Path | None:
+    """loss_curves.png: train loss, val loss and val action error against step."""
+    if not history:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name, ax in (("train_loss", axes[0]), ("val_loss", axes[0]), ("val_action_error", axes[1])):
+        points = [(h["step"], h[name]) for h in history if name in h]
+        if points:
+            ax.plot(*zip(*points, strict=True), label=name.replace("_", " "), marker="." if len(points) < 50 else None)
+    for ax, title in zip(axes, ("flow-matching loss", "val action error (normalized L2)"), strict=True):
+        ax.set_xlabel("step")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    path = Path(run_dir) / "loss_curves.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+class Trainer:
+    def __init__(self, job: TrainJob, progress: bool = True):
+        self.job, self.cfg = job, job.train
+        self.rank, self.local_rank, self.world = distributed()
+        self.main = self.rank == 0
+        self.device = pick_device(self.cfg, self.local_rank)
+        self.run_dir = Path(job.run_dir)
+        self.progress = progress and self.main
+        micro = self.cfg.batch_size // self.cfg.accumulate
+        if micro * self.cfg.accumulate != self.cfg.batch_size or micro % self.world:
+            raise ValueError(f"batch size {self.cfg.batch_size} must split into {self.cfg.accumulate} micro-batches "
+                             f"divisible by {self.world} ranks")
+        self.micro_batch = micro
+        self.catalog = None
+        if job.catalog and self.main:
+            from catalog import Catalog
+
+            self.catalog = Catalog(Path(job.catalog))
+
+    # -- state --------------------------------------------------------------------------------------------------
+    def _build(self) -> None:
+        cfg, job = self.cfg, self.job
+        torch.manual_seed(cfg.seed)
+        resume = latest(self.run_dir)
+        if resume is not None:
+            policy = load_checkpoint(resume).policy
+        elif job.init_from:
+            parent = load_checkpoint(job.init_from)
+            policy = parent.policy  # the parent's architecture and weights; this job's training knobs
+            policy.config = replace(parent.policy.config, **{k: getattr(job.policy, k) for k in (
+                "max_prefix", "prefix_noise", "p_operator", "p_subtask", "p_drop_proprio")})
+        else:
+            policy = build_policy(job.policy)
+        self.policy = policy.to(self.device)
+        self.optimizer = torch.optim.AdamW(param_groups(self.policy, cfg), lr=cfg.lr, betas=cfg.betas)
+        warmup = max(1, cfg.warmup_steps)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: min(1.0, (s + 1) / warmup))
+        self.generator = torch.Generator().manual_seed(cfg.seed * 1000 + self.rank)
+        self.rng = np.random.default_rng([cfg.seed, self.rank])
+        self.step, self.position, self.best = 0, 0, []
+        self.history: list[dict] = []
+        if resume is not None:
+            state = torch.load(resume / "trainer.pt", map_location="cpu", weights_only=False)
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+            self.step, self.position, self.best = state["step"], state["position"], state["best"]
+            self.history = [h for h in state["history"] if h["step"] <= self.step]
+            rngs = state["rng"][self.rank]
+            self.generator.set_state(rngs["generator"])
+            self.rng.bit_generator.state = rngs["numpy"]
+            torch.set_rng_state(rngs["torch"])
+            random.setstate(rngs["python"])
+            log.info("resuming %s from step %d (%s)", job.run_id, self.step, resume)
+        self.model = self.policy
+        if self.world > 1:
+            self.model = DistributedDataParallel(self.policy, device_ids=[self.device] if self.device.type == "cuda"
+                                                 else None)
+        if cfg.compile:
+            self.model = torch.compile(self.model)
+
+    def _rng_states(self) -> list[dict]:
+        mine = {"generator": self.generator.get_state(), "numpy": self.rng.bit_generator.state,
+                "torch": torch.get_rng_state(), "python": random.getstate()}
+        if self.world == 1:
+            return [mine]
+        everyone = [None] * self.world
+        dist.all_gather_object(everyone, mine)
+        return everyone
+
+    # -- the loop -----------------------------------------------------------------------------------------------
+    def run(self) -> dict:
+        cfg, job = self.cfg, self.job
+        self._build()
+        norm = NormStats.load(Path(job.norm_stats))
+        size = self.policy.config.vision.image_size
+        train_set, sizes, weights = datasets(job.train_episodes, norm, DataConfig(
+            image_size=size, augment=AugmentConfig() if cfg.augment else None, seed=cfg.seed), job.mixture)
+        val_set = ChunkDataset(job.val_episodes or job.train_episodes[:1], norm, DataConfig(image_size=size))
+        stream = BatchStream(sizes, weights, self.micro_batch, self.position, cfg.seed, self.rank, self.world)
+        extra = {"persistent_workers": True, "multiprocessing_context": "forkserver"} if cfg.workers else {}
+        batches = iter(DataLoader(train_set, batch_sampler=stream, num_workers=cfg.workers, **extra))
+        if self.catalog:
+            self.catalog.record_run(job.run_id, job.kind, job.to_json() | {"train_episodes": len(
+                job.train_episodes), "val_episodes": len(job.val_episodes)}, str(self.run_dir), job.parent,
+                job.selection | {"mixture": job.mixture})
+        writer = None
+        if self.main:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(str(self.run_dir / "tensorboard"), purge_step=self.step + 1)
+        bar = tqdm(total=cfg.steps, initial=self.step, desc=f"train {job.run_id}", disable=not self.progress)
+        self.policy.train()
+        running = []
+        while self.step < cfg.steps:
+            for micro in range(cfg.accumulate):
+                batch = to_device(next(batches), self.device)
+                sync = micro == cfg.accumulate - 1 or self.world == 1
+                with (nullcontext() if sync else self.model.no_sync()), autocast(cfg, self.device):
+                    loss = self.model(batch, self.generator, self.rng) / cfg.accumulate
+                loss.backward()
+                running.append(loss.item() * cfg.accumulate)
+                self.position += 1
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip)
+            self.optimizer.step()
+            self.scheduler.step()
+            self.optimizer.zero_grad(set_to_none=True)
+            self.step += 1
+            bar.update()
+            last = self.step == cfg.steps
+            if self.step % cfg.log_every == 0 or last:
+                train_loss = self._mean_across_ranks(float(np.mean(running)))
+                running = []
+                self._log({"train_loss": train_loss, "grad_norm": float(grad_norm),
+                           "lr": self.scheduler.get_last_lr()[0]}, writer)
+                bar.set_postfix(loss=f"{train_loss:.4f}")
+            if self.step % cfg.eval_every == 0 or last:
+                metrics = evaluate(self.policy, val_set, cfg, self.device) if self.main else {}
+                self._log(metrics, writer)
+            if self.step % cfg.checkpoint_every == 0 or last:
+                self._checkpoint()
+        bar.close()
+        summary = {"run_id": job.run_id, "step": self.step, "best": self.best[0]["id"] if self.best else None,
+                   "last": f"{job.run_id}/step_{self.step:07d}", "metrics": self.history[-1] if self.history else {}}
+        if self.main:
+            writer.close()
+            write_curves(self.run_dir, self.history)
+            (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+            if self.catalog:
+                self.catalog.finish_run(job.run_id)
+        if self.world > 1:
+            dist.barrier()
+        return summary
+
+    def _mean_across_ranks(self, value: float) -> float:
+        if self.world == 1:
+            return value
+        t = torch.tensor([value], device=self.device)
+        dist.all_reduce(t)
+        return t.item() / self.world
+
+    def _log(self, metrics: dict[str, float], writer) -> None:
+        if not self.main or not metrics:
+            return
+        if self.history and self.history[-1]["step"] == self.step:
+            self.history[-1].update(metrics)
+        else:
+            self.history.append({"step": self.step, **metrics})
+        for name, value in metrics.items():
+            writer.add_scalar(name, value, self.step)
+        if self.catalog:
+            self.catalog.record_metrics(self.job.run_id, self.step, metrics)
+
+    def _checkpoint(self) -> None:
+        states = self._rng_states()
+        if not self.main:
+            dist.barrier()
+            return
+        job = self.job
+        metrics = {k: v for k, v in (self.history[-1] if self.history else {}).items() if k != "step"}
+        folder = step_dir(self.run_dir, self.step)
+        checkpoint_id = f"{job.run_id}/step_{self.step:07d}"
+        error = metrics.get("val_action_error", float("inf"))
+        ranked = sorted([*[b for b in self.best if b["id"] != checkpoint_id],
+                         {"id": checkpoint_id, "step": self.step, "error": error}], key=lambda b: b["error"])
+        keep = ranked[: self.cfg.keep_best]
+        trainer = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                   "step": self.step, "position": self.position, "best": keep, "history": self.history,
+                   "rng": states}
+        meta = {"run_id": job.run_id, "step": self.step, "parent": job.parent, "metrics": metrics,
+                "mixture": job.mixture, "kind": job.kind}
+        if job.init_from:
+            meta["tokenizer_dir"] = job.init_from
+        save_checkpoint(folder, self.policy, meta, Path(job.norm_stats), trainer)
+        self.best = keep
+        if self.catalog:
+            config = self.policy.config
+            self.catalog.record_checkpoint(checkpoint_id, job.run_id, self.step, config.preset, config.conditioning,
+                                           str(folder), job.parent, job.mixture, metrics)
+        kept = {step_dir(self.run_dir, b["step"]) for b in keep} | {folder}
+        for older in (self.run_dir / "checkpoints").glob("step_*"):
+            if older == folder:
+                continue
+            (older / "trainer.pt").unlink(missing_ok=True)  # only the newest is resumed from
+            if older not in kept:  # neither among the best k nor the newest
+                shutil.rmtree(older, ignore_errors=True)
+                if self.catalog:
+                    self.catalog.prune_checkpoint(f"{job.run_id}/{older.name}")
+        if self.world > 1:
+            dist.barrier()
+
+
+def train(job: TrainJob, progress: bool = True) -> dict:
+    """Run (or resume) `job` in this process; under torchrun, every rank calls this."""
+    return Trainer(job, progress).run()

@@ -1,0 +1,147 @@
+"""The training loop on real cache episodes: checkpoints in the catalog, offline metrics, exact resume after a
+SIGKILL, DDP through torchrun with gloo, finetuning lineage."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from abc_core.data.dataset import EpisodeRef
+from abc_core.data.norm import compute_norm_stats
+from abc_core.formats import recorder, synthetic
+from abc_core.formats.source import source_uri
+from abc_core.models.dit import HeadConfig
+from abc_core.models.policy import PolicyConfig
+from abc_core.models.vit import ViTConfig
+from abc_core.train import TrainConfig, TrainJob, load_checkpoint, train
+from abc_core.video.cache import CacheEpisode, write_episode
+from catalog import Catalog
+
+MICRO = PolicyConfig(vision=ViTConfig(image_size=32, patch=16, width=32, depth=1, heads=2), head=HeadConfig(32, 1, 2),
+                     text_dim=32, max_prefix=3)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """Three synthetic episodes re-encoded into training-cache episodes, and their norm stats."""
+    root = tmp_path_factory.mktemp("train-data")
+    folders = synthetic.write_dataset(root / "raw", episodes=3, seconds=1.2, size=(64, 48), seed=4)
+    refs = []
+    for i, folder in enumerate(folders):
+        episode = recorder.read(source_uri(folder))
+        dest = write_episode(episode, root / "cache" / "train" / f"episode_{episode.episode_id}", image_size=32)
+        refs.append(EpisodeRef(str(dest), "synth" if i < 2 else "other", episode.episode_id, episode.num_steps,
+                               episode.prompt, episode.operator_id, tuple((s.start_step, s.end_step, s.label)
+                                                                           for s in episode.subtasks)))
+    norm = compute_norm_stats(CacheEpisode(r.cache_uri).states_actions() for r in refs)
+    path = root / "norm_stats.json"
+    path.write_text(json.dumps(norm.to_json()))
+    return refs, path
+
+
+def job(tmp_path, cache, name="run", **train):
+    refs, norm = cache
+    config = TrainConfig(**{"steps": 6, "batch_size": 4, "warmup_steps": 2, "eval_every": 3, "checkpoint_every": 3,
+                            "keep_best": 1, "val_batches": 1, "log_every": 1, "augment": True, **train})
+    return TrainJob(run_id=name, run_dir=str(tmp_path / name), policy=MICRO, train=config, train_episodes=refs,
+                    val_episodes=refs[2:], norm_stats=str(norm), catalog=str(tmp_path / "catalog.duckdb"))
+
+
+def weights(run_dir, step):
+    return load_file(str(run_dir / "checkpoints" / f"step_{step:07d}" / "model.safetensors"))
+
+
+def test_a_run_records_checkpoints_metrics_and_curves(tmp_path, cache):
+    summary = train(job(tmp_path, cache), progress=False)
+    run_dir = tmp_path / "run"
+    assert summary["step"] == 6 and summary["last"] == "run/step_0000006"
+    catalog = Catalog(tmp_path / "catalog.duckdb")
+    rows = catalog.rows("SELECT step, preset, conditioning, path, metrics FROM checkpoints ORDER BY step")
+    assert [r["step"] for r in rows] == [3, 6]
+    kept = [r for r in rows if r["path"]]
+    assert 1 <= len(kept) <= 2 and any(r["step"] == 6 for r in kept)  # best 1 by val action error + the newest
+    assert {"train_loss", "val_loss", "val_action_error"} <= json.loads(rows[1]["metrics"]).keys()
+    names = {r["name"] for r in catalog.rows("SELECT DISTINCT name FROM train_metrics")}
+    assert {"train_loss", "val_loss", "val_action_error", "lr", "grad_norm"} <= names
+    lrs = [r["value"] for r in catalog.rows("SELECT value FROM train_metrics WHERE name = 'lr' ORDER BY step")]
+    assert lrs[0] == pytest.approx(1e-4) and lrs[-1] == pytest.approx(1e-4)  # warmup of 2 steps, then constant
+    assert catalog.rows("SELECT status FROM runs")[0]["status"] == "finished"
+    assert (run_dir / "loss_curves.png").stat().st_size > 5000
+    assert any((run_dir / "tensorboard").iterdir())
+    ckpt = load_checkpoint(run_dir / "checkpoints" / "step_0000006")
+    assert ckpt.policy.config == MICRO and ckpt.meta["step"] == 6
+    assert not (run_dir / "checkpoints" / "step_0000003" / "trainer.pt").exists()  # only the newest resumes
+
+
+def test_resume_after_a_kill_is_exact(tmp_path, cache):
+    straight = job(tmp_path, cache, "straight", checkpoint_every=2, keep_best=3)
+    train(straight, progress=False)
+
+    killed = job(tmp_path, cache, "killed", checkpoint_every=2, keep_best=3)
+    spec = killed.save(tmp_path / "killed.json")
+    proc = subprocess.Popen([sys.executable, "-m", "abc_core.train", str(spec), "--no-progress"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    first = tmp_path / "killed" / "checkpoints" / "step_0000002" / "config.json"
+    deadline = time.monotonic() + 300
+    while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)  # no chance to clean up
+    proc.wait()
+    assert first.exists(), proc.stderr.read().decode()[-2000:]
+    assert not (tmp_path / "killed" / "summary.json").exists()  # killed mid-run, not after it finished
+    train(TrainJob.load(spec), progress=False)  # the rerun resumes from the newest checkpoint it finds
+
+    a, b = weights(tmp_path / "straight", 6), weights(tmp_path / "killed", 6)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    history = json.loads((tmp_path / "killed" / "summary.json").read_text())["metrics"]
+    assert history["step"] == 6
+
+
+def test_ddp_with_torchrun_on_gloo(tmp_path, cache):
+    spec = job(tmp_path, cache, "ddp", steps=2, eval_every=2, checkpoint_every=2).save(tmp_path / "ddp.json")
+    out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
+                          "29517", "-m", "abc_core.train", str(spec), "--no-progress"], capture_output=True, text=True,
+                         timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert out.returncode == 0, out.stderr[-3000:]
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    assert summary["step"] == 2
+    state = torch.load(tmp_path / "ddp" / "checkpoints" / "step_0000002" / "trainer.pt", weights_only=False)
+    assert len(state["rng"]) == 2  # both ranks' RNG states, for an exact resume of the same world size
+    # the two ranks drew different micro-batches: their per-rank generators differ
+    assert not torch.equal(state["rng"][0]["generator"], state["rng"][1]["generator"])
+
+
+def test_finetune_starts_from_the_parent_and_records_lineage(tmp_path, cache):
+    train(job(tmp_path, cache, "base", steps=3), progress=False)
+    parent_dir = tmp_path / "base" / "checkpoints" / "step_0000003"
+    child = replace(job(tmp_path, cache, "child", steps=3, lr=1e-5), kind="finetune", parent="base/step_0000003",
+                    init_from=str(parent_dir), mixture={"synth": 1.0})
+    train(child, progress=False)
+    catalog = Catalog(tmp_path / "catalog.duckdb")
+    lineage = catalog.rows("SELECT ancestor FROM checkpoint_lineage WHERE checkpoint_id = 'child/step_0000003'")
+    assert [r["ancestor"] for r in lineage] == ["base/step_0000003"]
+    before, after = weights(tmp_path / "base", 3), weights(tmp_path / "child", 3)
+    moved = max((after[k] - before[k]).abs().max().item() for k in before)
+    assert 0 < moved < 1e-3  # it started from the parent's weights and moved a little at lr 1e-5
+
+
+def test_mixture_weights_decide_what_is_trained_on(cache):
+    from abc_core.data.dataset import DataConfig
+    from abc_core.data.norm import NormStats
+    from abc_core.train.loop import BatchStream, datasets
+
+    refs, norm = cache
+    data, sizes, w = datasets(refs, NormStats.load(norm), DataConfig(image_size=32), {"synth": 0.8, "other": 0.2})
+    stream = iter(BatchStream(sizes, w, 100, 0, seed=0, rank=0, world=1))
+    picks = np.concatenate([next(stream) for _ in range(100)])
+    other_start = sizes[0]  # datasets are sorted by name: "other" first
+    share_other = np.mean(picks < other_start)
+    assert abs(share_other - 0.2) < 0.02
