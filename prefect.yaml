@@ -1,4 +1,4 @@
-# Deployments of the pipeline's flows. Later stages (pretrain, sim-eval, the scheduled sim-eval sweep,
+# Deployments of the pipeline's flows. Later stages (sim-eval, the scheduled sim-eval sweep,
 # real-eval-queue, finetune, dagger-round) are added here as they land.
 # On a cluster: `prefect work-pool create abc --type process`, `prefect deploy --all`, then `prefect worker start -p abc`
 # on each machine that holds the workspace ($ABC_HOME).
@@ -26,4 +26,9 @@ deployments:
   - name: default
     entrypoint: flows/index.py:index
     description: verify encoded episodes through the frame index and refresh norm stats
+    work_pool: {name: abc}
+  - name: default
+    entrypoint: flows/pretrain.py:pretrain
+    description: pretrain ABC-DiT on catalog episodes (SQL selection or mixture); reruns resume
+    parameters: {preset: tiny, conditioning: xattn, steps: 2000, batch_size: 32}
     work_pool: {name: abc}

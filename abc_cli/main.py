@@ -192,6 +192,48 @@ def status() -> None:
         print_table(*failures, title="failures")
 
 
+@app.command("train")
+def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="datasets to train on (default: all)"),
+              where: str | None = typer.Option(None, "--where", help="SQL predicate over usable_episodes"),
+              mixture: str | None = typer.Option(None, "--mixture", help='dataset weights, e.g. "a=0.8,b=0.2"'),
+              preset: str = typer.Option("tiny", "--preset", help="tiny, S, B, L or xL"),
+              conditioning: str = typer.Option("xattn", "--conditioning", help="xattn or adaln"),
+              steps: int = typer.Option(2000, "--steps"), batch_size: int = typer.Option(32, "--batch-size"),
+              lr: float = typer.Option(1e-4, "--lr"), warmup_steps: int = typer.Option(1000, "--warmup-steps"),
+              accumulate: int = typer.Option(1, "--accumulate"),
+              precision: str = typer.Option("auto", "--precision", help="auto, bf16 or fp32"),
+              compile: bool = typer.Option(False, "--compile"),
+              eval_every: int = typer.Option(100, "--eval-every"),
+              checkpoint_every: int = typer.Option(500, "--checkpoint-every"),
+              max_prefix: int = typer.Option(7, "--max-prefix", help="training-time RTC prefix 0..N"),
+              vision_weights: str | None = typer.Option(None, "--vision-weights", help="DINOv3/CLIP weights file"),
+              text_weights: str | None = typer.Option(None, "--text-weights", help="CLIP folder (HF layout)"),
+              workers: int = typer.Option(0, "--workers", "-j", help="DataLoader workers per rank"),
+              nproc: int = typer.Option(1, "--nproc", help="DDP processes (torchrun)"),
+              run_name: str | None = typer.Option(None, "--run-name", help="default: derived from the parameters")
+              ) -> None:
+    """Pretrain ABC-DiT on catalog episodes (the `pretrain` flow); a rerun with the same parameters resumes."""
+    from abc_core.models.policy import HEAD_PRESETS
+
+    if preset not in HEAD_PRESETS:
+        _fail(f"preset {preset!r}: expected one of {', '.join(HEAD_PRESETS)}")
+    if conditioning not in ("xattn", "adaln"):
+        _fail(f"conditioning {conditioning!r}: expected xattn or adaln")
+    weights = None
+    if mixture:
+        try:
+            weights = {k: float(v) for k, v in (part.split("=") for part in mixture.split(","))}
+        except ValueError:
+            _fail(f"--mixture {mixture!r}: expected name=weight,name=weight")
+    from flows.pretrain import pretrain
+
+    summary = pretrain(dataset or None, where, weights, preset, conditioning, steps, batch_size, lr, warmup_steps,
+                       accumulate=accumulate, precision=precision, compile=compile, eval_every=eval_every,
+                       checkpoint_every=checkpoint_every, max_prefix=max_prefix, vision_weights=vision_weights,
+                       text_weights=text_weights, workers=workers, nproc=nproc, run_name=run_name)
+    console.print(summary)
+
+
 @app.command()
 def demo(episodes: int = typer.Option(6, help="synthetic episodes to generate"),
          seconds: float = typer.Option(8.0, help="mean episode length")) -> None:

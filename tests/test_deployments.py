@@ -18,4 +18,5 @@ def test_every_entrypoint_resolves_to_a_flow_and_its_parameters_validate():
         assert isinstance(flow, Flow), d["entrypoint"]
         names.add(f"{flow.name}/{d['name']}")
         flow.validate_parameters(d.get("parameters", {}) | ({"path": "/data"} if flow.name == "ingest" else {}))
-    assert names == {"prepare-data/default", "ingest/default", "reencode/default", "index/default"}
+    assert names == {"prepare-data/default", "ingest/default", "reencode/default", "index/default",
+                     "pretrain/default"}

@@ -1,0 +1,52 @@
+"""The pretrain flow through a real Prefect harness on a prepared catalog: SQL selection, checkpoints in the
+catalog, artifacts, and a rerun that resumes instead of training again."""
+
+import pytest
+from typer.testing import CliRunner
+
+from abc_cli.main import app
+from abc_core.formats import synthetic
+from catalog import Catalog
+
+pytestmark = pytest.mark.usefixtures("prefect_harness")
+
+
+def test_pretrain_selects_by_sql_trains_and_resumes(workspace, tmp_path):
+    from prefect.client.orchestration import get_client
+
+    from flows.prepare_data import prepare_data
+    from flows.pretrain import pretrain
+
+    synthetic.write_dataset(tmp_path / "demo", episodes=4, seconds=1.0, size=(64, 48))
+    prepare_data([str(tmp_path / "demo")], "recorder", "demo", val_fraction=0.25, image_size=96)
+    summary = pretrain(datasets=["demo"], where="operator_id = 'op-0'", steps=2, batch_size=2, warmup_steps=1,
+                       eval_every=2, checkpoint_every=2)
+    catalog = Catalog(workspace.catalog_path)
+    run = catalog.rows("SELECT * FROM runs")[0]
+    assert run["status"] == "finished" and run["kind"] == "pretrain" and run["run_id"] == summary["run_id"]
+    assert '"where": "operator_id = \'op-0\'"' in run["selection"]
+    assert catalog.rows("SELECT count(*) AS n FROM checkpoints")[0]["n"] == 1
+    assert (workspace.runs_dir / run["run_id"] / "loss_curves.png").is_file()
+
+    again = pretrain(datasets=["demo"], where="operator_id = 'op-0'", steps=2, batch_size=2, warmup_steps=1,
+                     eval_every=2, checkpoint_every=2)
+    assert again["run_id"] == summary["run_id"] and again["step"] == 2
+    assert catalog.rows("SELECT count(*) AS n FROM checkpoints")[0]["n"] == 1  # resumed at the end: nothing new
+
+    import asyncio
+
+    async def artifact_keys():
+        async with get_client() as client:
+            return {a.key for a in await client.read_artifacts()}
+
+    keys = asyncio.run(artifact_keys())
+    assert any(k.startswith("checkpoints-pretrain-tiny") for k in keys)
+    assert any(k.startswith("loss-curves-pretrain-tiny") for k in keys)
+
+
+def test_train_cli_refuses_bad_parameters_before_any_work(workspace):
+    runner = CliRunner()
+    result = runner.invoke(app, ["train", "--preset", "XXL"])
+    assert result.exit_code == 2 and "preset 'XXL'" in result.output
+    result = runner.invoke(app, ["train", "--mixture", "a:1"])
+    assert result.exit_code == 2 and "--mixture" in result.output
