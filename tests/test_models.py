@@ -3,7 +3,6 @@
 import json
 from dataclasses import replace
 
-import numpy as np
 import pytest
 import torch
 from safetensors.torch import save_file
@@ -175,12 +174,20 @@ def test_clip_bpe_and_text_encoder_from_a_local_folder(tmp_path):
     assert not torch.allclose(a[0], a[1])
 
 
-def test_compose_prompt_drops_operator_and_subtask_at_their_rates():
-    rng = np.random.default_rng(0)
-    prompts = [compose_prompt("fold", "op-1", "grasp", rng, 0.2, 0.2) for _ in range(10_000)]
-    assert abs(np.mean(["operator: op-1" in p for p in prompts]) - 0.2) < 0.02
-    assert abs(np.mean(["subtask: grasp" in p for p in prompts]) - 0.2) < 0.02
-    assert all("subtask" not in compose_prompt("fold", "op-1", "", rng, 1.0, 1.0) for _ in range(10))
+def test_conditioning_dropout_rates_and_prompts(monkeypatch):
+    policy = micro_policy()
+    draws = policy.draw(20_000, torch.Generator().manual_seed(0))
+    assert abs(draws.operator.float().mean() - 0.2) < 0.01 and abs(draws.subtask.float().mean() - 0.2) < 0.01
+    assert abs(draws.drop_proprio.float().mean() - 0.1) < 0.01
+    assert compose_prompt("fold", "op-1", "grasp") == "fold; operator: op-1; subtask: grasp"
+    seen = []
+    original = policy.encode
+    monkeypatch.setattr(policy, "encode", lambda i, s, prompts, d: seen.extend(prompts) or original(i, s, prompts, d))
+    data = batch(b=64)
+    data["subtask"] = ["grasp"] * 32 + [""] * 32  # the second half is not annotated
+    policy.loss(data, policy.draw(64, torch.Generator().manual_seed(1)))
+    assert any("subtask: grasp" in p for p in seen[:32]) and not any("subtask" in p for p in seen[32:])
+    assert any("operator: op" in p for p in seen) and any(p == "task" for p in seen)
 
 
 def micro_policy(**kw) -> ABCPolicy:
@@ -209,13 +216,46 @@ def test_rtc_prefix_tokens_get_time_zero_and_clean_actions(monkeypatch):
 
     monkeypatch.setattr(policy, "velocity", spy)
     data = batch(b=64)
-    policy.loss(data, torch.Generator().manual_seed(0))
+    policy.loss(data, policy.draw(64, torch.Generator().manual_seed(0)))
     t, x_t, a = seen["t"], seen["x_t"], data["actions"]
     prefix = (t == 0).sum(1)
     assert set(prefix.tolist()) == {0, 1, 2, 3}  # d drawn from 0..max_prefix
     for i, d in enumerate(prefix.tolist()):
         assert (t[i, d:] == t[i, d]).all() and t[i, d] > 0  # one flow time for the postfix
         assert (x_t[i, :d] - a[i, :d]).abs().max() < 0.3 if d else True  # clean plus 0.05 noise
+
+
+def test_time_convention_is_one_for_noise():
+    policy = micro_policy()
+    actions = torch.randn(3, 8, 14)
+    draws = policy.draw(3, torch.Generator().manual_seed(0))
+    draws.prefix_len.zero_()
+    draws.t.fill_(1.0)
+    x_t, t_tok, target, _ = policy.flow_inputs(actions, draws)
+    assert torch.equal(x_t, draws.noise) and torch.equal(target, draws.noise - actions) and (t_tok == 1).all()
+    draws.t.fill_(0.0)
+    assert torch.equal(policy.flow_inputs(actions, draws)[0], actions)
+
+
+def test_the_loss_ignores_prefix_targets(monkeypatch):
+    policy = micro_policy()
+    data = batch(b=16)
+    draws = policy.draw(16, torch.Generator().manual_seed(2))
+    draws.prefix_len.fill_(3)
+    base = policy.loss(data, draws).item()
+    original = policy.flow_inputs
+
+    def shifted(region: str):
+        def inputs(actions, d):
+            x_t, t_tok, target, in_prefix = original(actions, d)
+            where = in_prefix if region == "prefix" else ~in_prefix
+            return x_t, t_tok, torch.where(where[..., None], target + 100.0, target), in_prefix
+        return inputs
+
+    monkeypatch.setattr(policy, "flow_inputs", shifted("prefix"))
+    assert policy.loss(data, draws).item() == pytest.approx(base, rel=1e-6)
+    monkeypatch.setattr(policy, "flow_inputs", shifted("postfix"))
+    assert policy.loss(data, draws).item() > base + 100
 
 
 def test_flow_matching_learns_a_chunk_and_the_sampler_pins_the_prefix():
@@ -232,7 +272,7 @@ def test_flow_matching_learns_a_chunk_and_the_sampler_pins_the_prefix():
 
     before = action_error()
     for _ in range(200):
-        loss = policy.loss(data, g)
+        loss = policy.loss(data, policy.draw(4, g))
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -105,18 +105,49 @@ def test_resume_after_a_kill_is_exact(tmp_path, cache):
     assert history["step"] == 6
 
 
-def test_ddp_with_torchrun_on_gloo(tmp_path, cache):
-    spec = job(tmp_path, cache, "ddp", steps=2, eval_every=2, checkpoint_every=2).save(tmp_path / "ddp.json")
+def test_a_ddp_step_on_two_gloo_ranks_equals_one_process_on_the_same_batch(tmp_path, cache):
+    kw = {"steps": 1, "eval_every": 1, "checkpoint_every": 1}
+    train(job(tmp_path, cache, "single", **kw), progress=False)
+    spec = job(tmp_path, cache, "ddp", **kw).save(tmp_path / "ddp.json")
     out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
                           "29517", "-m", "abc_core.train", str(spec), "--no-progress"], capture_output=True, text=True,
                          timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert out.returncode == 0, out.stderr[-3000:]
-    summary = json.loads(out.stdout.strip().splitlines()[-1])
-    assert summary["step"] == 2
-    state = torch.load(tmp_path / "ddp" / "checkpoints" / "step_0000002" / "trainer.pt", weights_only=False)
-    assert len(state["rng"]) == 2  # both ranks' RNG states, for an exact resume of the same world size
-    # the two ranks drew different micro-batches: their per-rank generators differ
-    assert not torch.equal(state["rng"][0]["generator"], state["rng"][1]["generator"])
+    assert json.loads(out.stdout.strip().splitlines()[-1])["step"] == 1
+    start = initial_weights()
+    single, ddp = weights(tmp_path / "single", 1), weights(tmp_path / "ddp", 1)
+    assert any(not torch.allclose(single[k], start[k]) for k in single)  # the step changed the weights
+    assert all(torch.allclose(single[k], ddp[k], atol=1e-6) for k in single)
+    state = torch.load(tmp_path / "ddp" / "checkpoints" / "step_0000001" / "trainer.pt", weights_only=False)
+    assert len(state["rng"]) == 2  # both ranks' RNG states
+
+
+def initial_weights():
+    """The policy's initial weights (seeded), as a run of zero steps would start."""
+    from abc_core.models.policy import build_policy
+
+    torch.manual_seed(0)
+    return build_policy(MICRO).state_dict()
+
+
+def test_train_loss_falls_on_pipeline_data_and_a_checkpoint_samples_like_the_live_policy(tmp_path, cache):
+    from abc_core.train.loop import Trainer
+
+    trainer = Trainer(job(tmp_path, cache, "learn", steps=150, batch_size=8, lr=1e-3, warmup_steps=10,
+                          eval_every=150, checkpoint_every=150, log_every=10), progress=False)
+    trainer.run()
+    catalog = Catalog(tmp_path / "catalog.duckdb")
+    losses = [r["value"] for r in catalog.rows(
+        "SELECT value FROM train_metrics WHERE run_id = 'learn' AND name = 'train_loss' ORDER BY step")]
+    assert np.mean(losses[-3:]) < 0.6 * losses[0], losses
+    loaded = load_checkpoint(tmp_path / "learn" / "checkpoints" / "step_0000150").policy.eval()
+    live = trainer.policy.eval()
+    images = torch.randint(0, 255, (2, 3, 3, 32, 32), dtype=torch.uint8)
+    state = torch.randn(2, 14)
+    with torch.no_grad():
+        a = live.sample(live.encode(images, state, ["x", "y"]), generator=torch.Generator().manual_seed(5))
+        b = loaded.sample(loaded.encode(images, state, ["x", "y"]), generator=torch.Generator().manual_seed(5))
+    assert torch.equal(a, b)
 
 
 def test_finetune_starts_from_the_parent_and_records_lineage(tmp_path, cache):

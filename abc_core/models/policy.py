@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -102,16 +101,31 @@ class Conditioning:
     memory: torch.Tensor | None  # (B, M, width) for xattn
 
 
-def compose_prompt(prompt: str, operator: str, subtask: str, rng: np.random.Generator, p_operator: float,
-                   p_subtask: float) -> str:
-    """The prompt with the operator id and the subtask appended, each with its probability (subtask only where
-    annotated): conditioning dropout, so the policy runs with or without them."""
+def compose_prompt(prompt: str, operator: str = "", subtask: str = "") -> str:
+    """The prompt, with the operator id and the subtask appended when given. Training passes each one with its
+    probability (conditioning dropout: the subtask only where annotated), so the policy runs with or without."""
     parts = [prompt]
-    if operator and rng.random() < p_operator:
+    if operator:
         parts.append(f"operator: {operator}")
-    if subtask and rng.random() < p_subtask:
+    if subtask:
         parts.append(f"subtask: {subtask}")
     return "; ".join(parts)
+
+
+@dataclass
+class Draws:
+    """A training batch's random choices (rows = samples)."""
+
+    noise: torch.Tensor  # (B, chunk, A) ε
+    t: torch.Tensor  # (B,) flow time of the postfix
+    prefix_len: torch.Tensor  # (B,) d in 0..max_prefix
+    jitter: torch.Tensor  # (B, chunk, A) prefix_noise · N(0, 1)
+    drop_proprio: torch.Tensor  # (B,) bool
+    operator: torch.Tensor  # (B,) bool: append the operator id
+    subtask: torch.Tensor  # (B,) bool: append the subtask
+
+    def rows(self, start: int, stop: int) -> Draws:
+        return Draws(*(getattr(self, f)[start:stop] for f in self.__dataclass_fields__))
 
 
 class ABCPolicy(nn.Module):
@@ -160,36 +174,49 @@ class ABCPolicy(nn.Module):
         return self.head(x_t, t, cond.vector, cond.memory)
 
     # -- training -----------------------------------------------------------------------------------------------
-    def forward(self, batch: dict, generator: torch.Generator | None = None,
-                rng: np.random.Generator | None = None) -> torch.Tensor:
-        """The training loss (what DistributedDataParallel wraps)."""
-        return self.loss(batch, generator, rng)
+    def draw(self, batch_size: int, generator: torch.Generator | None = None) -> Draws:
+        """The random choices of one training batch. A function of the generator alone, so DDP ranks can each
+        take their rows of one global draw, and a resumed run draws what the uninterrupted one would have."""
+        c, b, shape = self.config, batch_size, (batch_size, self.config.chunk, self.config.action_dim)
+        return Draws(noise=torch.randn(shape, generator=generator), t=torch.rand(b, generator=generator),
+                     prefix_len=torch.randint(0, c.max_prefix + 1, (b,), generator=generator),
+                     jitter=c.prefix_noise * torch.randn(shape, generator=generator),
+                     drop_proprio=torch.rand(b, generator=generator) < c.p_drop_proprio,
+                     operator=torch.rand(b, generator=generator) < c.p_operator,
+                     subtask=torch.rand(b, generator=generator) < c.p_subtask)
 
-    def loss(self, batch: dict, generator: torch.Generator | None = None, rng: np.random.Generator | None = None
-             ) -> torch.Tensor:
-        """Flow-matching loss with training-time RTC on a batch from `ChunkDataset`."""
-        c = self.config
-        actions = batch["actions"]
+    def flow_inputs(self, actions: torch.Tensor, draws: Draws) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                                                          torch.Tensor]:
+        """(x_t, per-token t, target u = ε − a, in-prefix mask) for clean chunks `actions` (B, T, A): the first d
+        actions of each sample are given clean (t = 0, plus the small jitter), the rest at that sample's t."""
         b, horizon, _ = actions.shape
         device = actions.device
-        rng = rng or np.random.default_rng()
-        prompts = [compose_prompt(p, o, s, rng, c.p_operator, c.p_subtask)
-                   for p, o, s in zip(batch["prompt"], batch["operator_id"], batch["subtask"], strict=True)]
-        drop = torch.rand(b, generator=generator).to(device) < c.p_drop_proprio
-        cond = self.encode(batch["images"], batch["state"], prompts, drop)
-
-        noise = torch.randn(actions.shape, generator=generator).to(device)
-        t = torch.rand(b, 1, generator=generator).to(device).expand(b, horizon)
-        prefix_len = torch.randint(0, c.max_prefix + 1, (b, 1), generator=generator).to(device)
-        in_prefix = torch.arange(horizon, device=device)[None] < prefix_len  # (B, T)
-        t_tok = torch.where(in_prefix, torch.zeros_like(t), t)
+        noise, jitter = draws.noise[:, :horizon].to(device), draws.jitter[:, :horizon].to(device)
+        in_prefix = torch.arange(horizon, device=device)[None] < draws.prefix_len.to(device)[:, None]
+        t_tok = torch.where(in_prefix, 0.0, draws.t.to(device)[:, None].expand(b, horizon))
         x_t = (1 - t_tok[..., None]) * actions + t_tok[..., None] * noise
-        prefix_jitter = c.prefix_noise * torch.randn(actions.shape, generator=generator).to(device)
-        x_t = torch.where(in_prefix[..., None], actions + prefix_jitter, x_t)
-        target = noise - actions
+        x_t = torch.where(in_prefix[..., None], actions + jitter, x_t)
+        return x_t, t_tok, noise - actions, in_prefix
+
+    def forward(self, batch: dict, draws: Draws) -> torch.Tensor:
+        """The training loss (what DistributedDataParallel wraps)."""
+        return self.loss(batch, draws)
+
+    def loss(self, batch: dict, draws: Draws | None = None) -> torch.Tensor:
+        """Flow-matching loss with training-time RTC on a batch from `ChunkDataset`: the squared error of the
+        predicted velocity on each sample's postfix (inside the episode), averaged per sample, then over samples
+        (so equal DDP shards average to the global batch's loss)."""
+        actions = batch["actions"]
+        draws = draws or self.draw(len(actions))
+        prompts = [compose_prompt(p, o if op else "", s if sub else "")
+                   for p, o, s, op, sub in zip(batch["prompt"], batch["operator_id"], batch["subtask"],
+                                               draws.operator.tolist(), draws.subtask.tolist(), strict=True)]
+        cond = self.encode(batch["images"], batch["state"], prompts, draws.drop_proprio.to(actions.device))
+        x_t, t_tok, target, in_prefix = self.flow_inputs(actions, draws)
         error = F.mse_loss(self.velocity(x_t, t_tok, cond), target, reduction="none").mean(-1)
-        weight = (~in_prefix & ~batch["action_is_pad"].to(device)).float()  # the postfix, inside the episode
-        return (error * weight).sum() / weight.sum().clamp(min=1.0)
+        weight = (~in_prefix & ~batch["action_is_pad"].to(actions.device)).float()
+        per_sample = (error * weight).sum(1) / weight.sum(1).clamp(min=1.0)
+        return per_sample.mean()
 
     # -- inference ----------------------------------------------------------------------------------------------
     @torch.no_grad()

@@ -129,13 +129,12 @@ def evaluate(policy: ABCPolicy, data: ChunkDataset, cfg: TrainConfig, device: to
     size = max(1, cfg.batch_size // max(1, cfg.accumulate))
     picks = np.linspace(0, len(data) - 1, min(len(data), size * cfg.val_batches)).astype(int)
     generator = torch.Generator().manual_seed(EVAL_SEED)
-    rng = np.random.default_rng(EVAL_SEED)
     losses, errors, weights = [], [], []
     loader = DataLoader(torch.utils.data.Subset(data, picks.tolist()), batch_size=size)
     for batch in loader:
         batch = to_device(batch, device)
         with autocast(cfg, device):
-            losses.append(policy.loss(batch, generator, rng).item())
+            losses.append(policy.loss(batch, policy.draw(len(batch["actions"]), generator)).item())
             cond = policy.encode(batch["images"], batch["state"], list(batch["prompt"]))
             sampled = policy.sample(cond, generator=generator).float()
         valid = ~batch["action_is_pad"]
@@ -209,8 +208,6 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(param_groups(self.policy, cfg), lr=cfg.lr, betas=cfg.betas)
         warmup = max(1, cfg.warmup_steps)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: min(1.0, (s + 1) / warmup))
-        self.generator = torch.Generator().manual_seed(cfg.seed * 1000 + self.rank)
-        self.rng = np.random.default_rng([cfg.seed, self.rank])
         self.step, self.position, self.best = 0, 0, []
         self.history: list[dict] = []
         if resume is not None:
@@ -220,10 +217,9 @@ class Trainer:
             self.step, self.position, self.best = state["step"], state["position"], state["best"]
             self.history = [h for h in state["history"] if h["step"] <= self.step]
             rngs = state["rng"][self.rank]
-            self.generator.set_state(rngs["generator"])
-            self.rng.bit_generator.state = rngs["numpy"]
             torch.set_rng_state(rngs["torch"])
             random.setstate(rngs["python"])
+            np.random.set_state(rngs["numpy"])
             log.info("resuming %s from step %d (%s)", job.run_id, self.step, resume)
         self.model = self.policy
         if self.world > 1:
@@ -233,8 +229,7 @@ class Trainer:
             self.model = torch.compile(self.model)
 
     def _rng_states(self) -> list[dict]:
-        mine = {"generator": self.generator.get_state(), "numpy": self.rng.bit_generator.state,
-                "torch": torch.get_rng_state(), "python": random.getstate()}
+        mine = {"torch": torch.get_rng_state(), "python": random.getstate(), "numpy": np.random.get_state()}
         if self.world == 1:
             return [mine]
         everyone = [None] * self.world
@@ -268,9 +263,10 @@ class Trainer:
         while self.step < cfg.steps:
             for micro in range(cfg.accumulate):
                 batch = to_device(next(batches), self.device)
+                draws = self.draws(self.position)
                 sync = micro == cfg.accumulate - 1 or self.world == 1
                 with (nullcontext() if sync else self.model.no_sync()), autocast(cfg, self.device):
-                    loss = self.model(batch, self.generator, self.rng) / cfg.accumulate
+                    loss = self.model(batch, draws) / cfg.accumulate
                 loss.backward()
                 running.append(loss.item() * cfg.accumulate)
                 self.position += 1
@@ -304,6 +300,13 @@ class Trainer:
         if self.world > 1:
             dist.barrier()
         return summary
+
+    def draws(self, position: int):
+        """This rank's rows of global micro-batch `position`'s random draws (noise, t, prefix lengths,
+        conditioning dropout): the same whatever the number of ranks, and the same after a resume."""
+        generator = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + position)
+        per_rank = self.micro_batch // self.world
+        return self.policy.draw(self.micro_batch, generator).rows(self.rank * per_rank, (self.rank + 1) * per_rank)
 
     def _mean_across_ranks(self, value: float) -> float:
         if self.world == 1:
