@@ -54,6 +54,6 @@ def test_one_bottle_variant_and_registry():
     set_free_pose(station, "bottle0", [BIN_CENTRE[0], BIN_CENTRE[1], 0.2])
     settle(station, 1.5)
     assert task.rubric(station).strict_success
-    assert "mugs" in PLANNED
+    assert "sweep" in PLANNED
     with pytest.raises(ValueError, match="planned"):
-        make_task("mugs")
+        make_task("sweep")

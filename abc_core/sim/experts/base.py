@@ -137,7 +137,7 @@ class Driver:
             yield self.command.copy(), label
 
     def home(self, label: str, seconds: float, sides=SIDES) -> Iterator[Step]:
-        """Back to the home joints (blended in joint space), grippers open."""
+        """Back to the home arm joints (blended in joint space); the grippers stay as they are."""
         steps = max(1, round(seconds * self.style.pace * layout.FPS))
         start = self.command.copy()
         idx = np.concatenate([ARM[side] for side in sides])

@@ -33,13 +33,14 @@ TILT = np.radians(30)  # the hand's downward tilt when sliding under the rim (sh
 TIP_END = np.radians(88)  # the hand's tilt when the plate stands on edge (straight down is a wrist singularity)
 INSIDE = 0.037  # how far inside the rim the tool point goes: the lower finger gets under it within ±12 mm
 BELOW = 0.002  # the tool point starts this far below the rim's mid-plane, so the lower finger passes under it
-GRIP_OPEN = 0.79  # a 74 mm opening for the 22 mm rim: the tilted pads clear the lip above and the table below
+GRIP_OPEN = 0.79  # a 74 mm opening for the 30 mm rim: the tilted pads clear the lip above and the table below
 BACK_OFF = 0.06  # the last stretch before the grasp is along the tool's axis
 LIFT = 0.06  # how far the plate standing on edge is lifted before it is carried
 CARRY_PITCH = np.radians(60)  # the hand pitched along +x while carrying: a plate held upright this way is in reach
 CARRY_BOTTOM = 0.05  # the plate's lowest point above the table while it slides into the slot (clears the rails)
 # how much of the hand's error a guided move corrects each step, at most how much, and for how long after
 GUIDE_GAIN, GUIDE_MAX, SETTLE_STEPS = 0.3, 0.02, 10
+SWING_S = 0.4  # even a fast operator lets a plate hanging from a pinch stop swinging before aiming it
 TRIES = 3
 
 
@@ -107,16 +108,22 @@ def demonstrate(task: Dishrack, driver: Driver) -> Iterator[Step]:
             s = k / steps
             yield from driver.move(label, step_s, {side: goal_at(end * (3 * s * s - 2 * s * s * s))})
 
-    def guided(label: str, seconds: float, side: str, goal: mink.SE3) -> Iterator[Step]:
-        """A slow move near the table, watching the hand: the arm's wrist lags and dips below a commanded path
-        close to the table, so each step aims off by the error seen so far, as an operator corrects by eye."""
+    def guided(label: str, seconds: float, side: str, goal: mink.SE3, plate: int | None = None) -> Iterator[Step]:
+        """A slow move watching the hand (or the held `plate`), as an operator corrects by eye: near the table
+        the arm's wrist lags and dips below a commanded path, and a hanging plate drifts off the hand's line, so
+        each step aims off by part of the error seen so far."""
         steps = max(1, round(seconds * style.pace * layout.FPS))
+
+        def seen() -> np.ndarray:
+            return station.site_pose(f"tcp_{side}")[0] if plate is None else task.plate(station, plate)[0]
+
         start, correction = driver.tool(side).translation(), np.zeros(3)
+        offset = seen() - start  # the watched point from the commanded tool point
         for k in range(1, steps + SETTLE_STEPS + 1):
             s = min_jerk(min(1.0, k / steps))
             on_path = (1 - s) * start + s * goal.translation()
             yield from driver.move(label, step_s, {side: pose(on_path + correction, goal.rotation())})
-            correction += GUIDE_GAIN * (on_path - station.site_pose(f"tcp_{side}")[0])
+            correction += GUIDE_GAIN * (on_path + offset - seen())
             correction *= min(1.0, GUIDE_MAX / (np.linalg.norm(correction) + 1e-9))  # no wind-up when blocked
 
     def reach_error(side: str, goal: mink.SE3) -> float:
@@ -132,9 +139,14 @@ def demonstrate(task: Dishrack, driver: Driver) -> Iterator[Step]:
         return rot.T @ (task.plate(station, i)[0] - tcp), rot
 
     def place_plate(side: str, centre: np.ndarray, rot: mink.SO3, i: int) -> mink.SE3:
-        """The tool pose that puts the held plate's centre at `centre` with the hand at `rot`."""
+        """The tool pose that puts the held plate's centre at `centre` with the hand turned to `rot`."""
         offset, _ = held(side, i)
         return pose(centre - rot.as_matrix() @ offset, rot)
+
+    def nudge_plate(side: str, centre: np.ndarray, i: int) -> mink.SE3:
+        """The hand, keeping its turn, shifted by what still parts the plate from `centre` (seen, not planned)."""
+        tool = driver.tool(side)
+        return pose(tool.translation() + centre - task.plate(station, i)[0], tool.rotation())
 
     for i in order:
         side = side_of(task.plate(station, i)[0][1])
@@ -166,13 +178,13 @@ def demonstrate(task: Dishrack, driver: Driver) -> Iterator[Step]:
             yield from driver.hold("grasp", style.settle_s)
             # the lower finger lifts the rim while the hand keeps its tilt, rising to the rim's mid-plane
             tipping = Tipping(*task.plate(station, i), approach)
-            yield from tip_path("grasp", 1.0, TILT, lambda a, t=tipping, g=grip, h=hand: pose(
+            yield from tip_path("grasp", 1.4, TILT, lambda a, t=tipping, g=grip, h=hand: pose(
                 t.carry(pose(g - [0, 0, BELOW * (1 - a / TILT)], h), a).translation(), h), side)
             yield from driver.move("grasp", 0.4, grip={side: 0.0})
             yield from driver.hold("grasp", style.settle_s / 2)
             # pinched: the hand now turns with the plate until it stands on its edge, then lifts it
             tipping, pinch = Tipping(*task.plate(station, i), approach), driver.tool(side)
-            yield from tip_path("lift", 1.6, TIP_END - TILT, lambda a, t=tipping, p=pinch: t.carry(p, a), side)
+            yield from tip_path("lift", 2.2, TIP_END - TILT, lambda a, t=tipping, p=pinch: t.carry(p, a), side)
             tool = driver.tool(side)
             yield from driver.move("lift", 0.8, {side: pose(tool.translation() + [0, 0, LIFT], tool.rotation())})
             yield from driver.hold("lift", style.settle_s / 2)
@@ -181,25 +193,25 @@ def demonstrate(task: Dishrack, driver: Driver) -> Iterator[Step]:
                 tool = driver.tool(side)
                 yield from driver.move("regrasp", 0.6, {side: pose(tool.translation() + [0, 0, 0.05], tool.rotation())})
                 continue
-            # turn the plate square to the slot (hand pitched along +x, closing along y, whichever way is nearer)
+            # turn the plate square to the slot (hand pitched along +x, closing along y, whichever way is in reach)
             slot = task.slot_centre(station, side)
             flip = min((1.0, -1.0), key=lambda f: reach_error(side, pose(slot, carrying(f))))
             rot, tool = carrying(flip), driver.tool(side)
-            yield from driver.move("move over rack", 1.2, {side: pose(tool.translation(), carrying(flip, TIP_END))})
+            yield from driver.move("move over rack", 1.6, {side: pose(tool.translation(), carrying(flip, TIP_END))})
             # the foot stands out of one face, the lip out of the other: centre what the plate spans in the slot
             face = np.sign(task.plate(station, i)[1][1])
             slot[1] = driver.aim(slot)[1] + face * (FOOT_HEIGHT - LIP_HEIGHT) / 2
             lowest = slot[2] - PLATE_RADIUS
-            entry = np.r_[slot[0] - RACK_HALF[0] - PLATE_RADIUS - 0.015, slot[1], slot[2] + CARRY_BOTTOM - lowest]
+            entry = np.r_[slot[0] - RACK_HALF[0] - PLATE_RADIUS - 0.03, slot[1], slot[2] + CARRY_BOTTOM - lowest]
             # back off in x first, then across: a straight line would sweep the plate over the rack's corner
             aside = np.r_[entry[0], task.plate(station, i)[0][1], entry[2]]
-            yield from driver.move("move over rack", 1.2, {side: place_plate(side, aside, rot, i)})
-            yield from driver.move("move over rack", 1.2, {side: place_plate(side, entry, rot, i)})
-            yield from driver.hold("move over rack", style.settle_s / 2)
-            for target, seconds in ((entry, 0.6), (np.r_[slot[:2], entry[2]], 1.4), (slot + [0, 0, 0.004], 0.8)):
+            yield from driver.move("move over rack", 1.6, {side: place_plate(side, aside, rot, i)})
+            yield from driver.move("move over rack", 1.6, {side: place_plate(side, entry, rot, i)})
+            yield from driver.hold("move over rack", max(SWING_S, style.settle_s))
+            for target, seconds in ((entry, 0.6), (np.r_[slot[:2], entry[2]], 2.0), (slot + [0, 0, 0.004], 1.0)):
                 # look where the plate hangs now (it swings in the pinch as the hand turns) before each stretch
-                yield from driver.move("insert", seconds, {side: place_plate(side, target, rot, i)})
-                yield from driver.hold("insert", style.settle_s / 2)
+                yield from guided("insert", seconds, side, nudge_plate(side, target, i), i)
+                yield from driver.hold("insert", max(SWING_S, style.settle_s) / 2)
             yield from driver.move("release", 0.4, grip={side: GRIP_OPEN})
             yield from driver.hold("release", style.settle_s + 0.2)
             tool = driver.tool(side)

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 from abc_core.sim.tasks.base import Rubric, SimTask
 from abc_core.sim.tasks.bottles import Bottles
+from abc_core.sim.tasks.mugs import Mugs
 
-TASKS: dict[str, type[SimTask]] = {"bottles": Bottles}
+TASKS: dict[str, type[SimTask]] = {"bottles": Bottles, "mugs": Mugs}
 #: ABC-Sim's other tasks, to be registered as they are built.
-PLANNED = ("mugs", "dishrack", "sweep", "hang_mug", "chess", "spell_abc", "markers_drawer", "pour_beads", "handover")
+PLANNED = ("dishrack", "sweep", "hang_mug", "chess", "spell_abc", "markers_drawer", "pour_beads", "handover")
 
 
 def make_task(name: str, **options) -> SimTask:

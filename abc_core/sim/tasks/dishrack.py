@@ -10,22 +10,23 @@ from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
 from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose
 
 PLATES = 2
-# A plate: a thin disc with a raised lip round its edge, standing on a foot so that a finger fits under the rim.
+# A plate (0.15 kg): a thin disc with a raised lip round its edge, standing on a foot so that a finger fits under
+# the rim. The rim is 30 mm thick where it is pinched: the one gripper servo squeezes each pad with only about
+# 100 N/m x half the width, so a thinner rim lets the plate slide out.
 PLATE_RADIUS, PLATE_HALF_THICKNESS = 0.085, 0.004
 LIP_HEIGHT, UNDER_HEIGHT, LIP_WIDTH, LIP_SEGMENTS = 0.018, 0.004, 0.014, 16  # the rim above and below the disc
 FOOT_RADIUS, FOOT_HEIGHT = 0.035, 0.034
 PLATE_REST_Z = TABLE_TOP + FOOT_HEIGHT + PLATE_HALF_THICKNESS  # the disc's centre when lying flat
-RIM_THICKNESS = 2 * PLATE_HALF_THICKNESS + LIP_HEIGHT + UNDER_HEIGHT  # what the fingers pinch
 # The rack: a base with three rows of tines along x; a plate stands between two rows (its face normal along y),
 # its edge cradled by two rails across the slots so it cannot roll. The slots are open at their ends.
 RACK_CENTRE = (0.45, CENTRE_Y)
-RACK_HALF = (0.1, 0.095, 0.005)
+RACK_HALF = (0.1, 0.1, 0.005)
 RACK_TOP = TABLE_TOP + 2 * RACK_HALF[2]
-TINE_ROWS_Y = (-0.085, 0.0, 0.085)
+TINE_ROWS_Y = (-0.09, 0.0, 0.09)
 TINES_X = (-0.09, -0.045, 0.0, 0.045, 0.09)
 TINE_RADIUS, TINE_HEIGHT = 0.004, 0.1
-SLOTS_Y = (0.0425, -0.0425)  # slot centres from the rack's centre: the left arm's slot, the right arm's
-SLOT_HALF_WIDTH = 0.0425 - TINE_RADIUS  # clear half width between two tine rows
+SLOTS_Y = (0.045, -0.045)  # slot centres from the rack's centre: the left arm's slot, the right arm's
+SLOT_HALF_WIDTH = 0.045 - TINE_RADIUS  # clear half width between two tine rows
 RAIL_RADIUS, RAILS_X = 0.006, (-0.04, 0.04)
 # plates start flat on each arm's side, close enough to its base to be tipped up on edge: polar ranges about the
 # base (distance, bearing towards the centre line)
@@ -47,8 +48,8 @@ class Dishrack(SimTask):
         self._picked = [False] * PLATES
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
-        # A plate hangs from a pinch of its rim: with the default pyramidal friction cones it creeps out of the
-        # 1.6 N pinch; elliptic cones with a high impratio hold it, as MuJoCo recommends for grasping.
+        # A plate hangs from a pinch of its rim (about 1.5 N per pad): with the default pyramidal friction cones it
+        # creeps out; elliptic cones with a high impratio hold it, as MuJoCo recommends for grasping.
         spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
         spec.option.impratio = 10
         box, cyl, capsule = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE

@@ -1,0 +1,161 @@
+"""Training and inference benchmark: `python -m bench.train [--steps 30] [--no-compile]`.
+
+Measured in one run and printed as tables, with the machine's load at start and end:
+1. training samples/s of the `tiny` preset on real cache episodes (synthetic recordings re-encoded by the
+   pipeline at 224 px, resized to the tiny ViT's 96 px by the dataset), batch 8, with 0 and 2 DataLoader
+   workers, and the share of each step spent waiting for the batch;
+2. inference ms per chunk (10 Euler steps, one observation): vision features computed once and reused by
+   every step, against recomputing them at every step; eager against torch.compile of the action head;
+3. per preset, parameter counts (backbone / head / total) and training FLOPs per sample (3 × the forward pass,
+   counted by torch.utils.flop_counter on the meta device) beside the paper's xL figures
+   (backbone 0.329 + head 0.349 = 0.678 TFLOPs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.console import Console
+from rich.table import Table
+from torch.utils.flop_counter import FlopCounterMode
+
+from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef, make_loader
+from abc_core.data.norm import compute_norm_stats
+from abc_core.formats import recorder, synthetic
+from abc_core.formats.source import source_uri
+from abc_core.models.policy import HEAD_PRESETS, ABCPolicy, count_parameters, preset
+from abc_core.models.vit import VIT_PRESETS
+from abc_core.video.cache import CacheEpisode, write_episode
+from bench.machine import machine_load
+
+PAPER_XL = {"backbone": 0.329, "head": 0.349, "total": 0.678}
+
+
+def cache_episodes(root: Path) -> tuple[list[EpisodeRef], object]:
+    folders = synthetic.write_dataset(root / "raw", episodes=3, seconds=6.0, size=(320, 240), seed=7)
+    refs = []
+    for folder in folders:
+        ep = recorder.read(source_uri(folder))
+        dest = write_episode(ep, root / "cache" / f"episode_{ep.episode_id}")
+        refs.append(EpisodeRef(str(dest), "bench", ep.episode_id, ep.num_steps, ep.prompt, ep.operator_id))
+    return refs, compute_norm_stats(CacheEpisode(r.cache_uri).states_actions() for r in refs)
+
+
+def training_rate(refs, norm, workers: int, steps: int) -> tuple[float, float]:
+    torch.manual_seed(0)
+    policy = ABCPolicy(preset("tiny"))
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=0.01)
+    data = ChunkDataset(refs, norm, DataConfig(image_size=policy.config.vision.image_size))
+    sampler = torch.utils.data.RandomSampler(data, replacement=True, num_samples=10**6,
+                                             generator=torch.Generator().manual_seed(0))
+    batches = iter(make_loader(data, batch_size=8, sampler=sampler, workers=workers))
+    next(batches)  # workers started, decoders open
+    generator = torch.Generator().manual_seed(1)
+    waited = total = 0.0
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        batch = next(batches)
+        t1 = time.perf_counter()
+        loss = policy.loss(batch, policy.draw(8, generator))
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)
+        opt.step()
+        t2 = time.perf_counter()
+        waited += t1 - t0
+        total += t2 - t0
+    return steps * 8 / total, waited / total
+
+
+def inference_ms(policy: ABCPolicy, cached: bool, repeats: int = 5) -> float:
+    images = torch.randint(0, 255, (1, 3, 3, 96, 96), dtype=torch.uint8)
+    state, prompt = torch.zeros(1, 14), ["throw the plastic bottles into the bin"]
+    generator = torch.Generator().manual_seed(0)
+    times = []
+    with torch.no_grad():
+        for _ in range(repeats + 1):
+            t0 = time.perf_counter()
+            if cached:
+                policy.sample(policy.encode(images, state, prompt), generator=generator)
+            else:  # what a runner without the cache does: the encoders run again at every Euler step
+                x = torch.randn(1, policy.config.chunk, 14, generator=generator)
+                for i in range(10):
+                    cond = policy.encode(images, state, prompt)
+                    x = x - 0.1 * policy.velocity(x, torch.full((1, policy.config.chunk), 1 - i / 10), cond)
+            times.append(time.perf_counter() - t0)
+    return 1000 * float(np.median(times[1:]))
+
+
+def flops(name: str) -> dict[str, float]:
+    """Training TFLOPs per sample (3 × forward) for the backbone on three 224 px views and for the rest."""
+    with torch.device("meta"):
+        policy = ABCPolicy(preset(name, **({} if name == "tiny" else {"vision": VIT_PRESETS["dinov3-B"]})))
+        size = policy.config.vision.image_size
+        images = torch.zeros(1, 3, 3, size, size)
+        batch = {"images": images, "state": torch.zeros(1, 14), "actions": torch.zeros(1, policy.config.chunk, 14),
+                 "action_is_pad": torch.zeros(1, policy.config.chunk, dtype=torch.bool), "prompt": ["a prompt"],
+                 "operator_id": [""], "subtask": [""]}
+        with torch.device("cpu"):
+            draws = policy.draw(1)
+        with FlopCounterMode(display=False) as vision:
+            policy.vision(images.flatten(0, 1))
+        with FlopCounterMode(display=False) as whole:
+            policy.loss(batch, draws)
+    backbone = 3 * vision.get_total_flops() / 1e12
+    total = 3 * whole.get_total_flops() / 1e12
+    return {"backbone": backbone, "head": total - backbone, "total": total}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=30, help="training steps per measurement")
+    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile measurement")
+    args = parser.parse_args()
+    console = Console()
+    load_start = machine_load()
+
+    speed = Table(title="tiny preset on this CPU")
+    for column in ("measure", "value"):
+        speed.add_column(column)
+    with tempfile.TemporaryDirectory() as tmp:
+        refs, norm = cache_episodes(Path(tmp))
+        for workers in (0, 2):
+            rate, wait = training_rate(refs, norm, workers, args.steps)
+            speed.add_row(f"training samples/s, {workers} workers (batch 8)", f"{rate:.1f}")
+            speed.add_row(f"share of step time waiting for data, {workers} workers", f"{wait:.0%}")
+    torch.manual_seed(0)
+    policy = ABCPolicy(preset("tiny")).eval()
+    speed.add_row("inference ms/chunk, eager, vision features cached", f"{inference_ms(policy, True):.1f}")
+    speed.add_row("inference ms/chunk, eager, recomputed every step", f"{inference_ms(policy, False):.1f}")
+    if not args.no_compile:
+        start = time.perf_counter()
+        policy.head = torch.compile(policy.head)
+        ms = inference_ms(policy, True)
+        speed.add_row("inference ms/chunk, torch.compile(head), cached", f"{ms:.1f}")
+        speed.add_row("  (torch.compile warm-up, s)", f"{time.perf_counter() - start:.0f}")
+    console.print(speed)
+
+    sizes = Table(title="presets: parameters and training TFLOPs per sample (3 × forward)")
+    for column in ("preset", "backbone M", "head M", "total M", "backbone TF", "head TF", "total TF"):
+        sizes.add_column(column)
+    for name in HEAD_PRESETS:
+        with torch.device("meta"):
+            p = ABCPolicy(preset(name, **({} if name == "tiny" else {"vision": VIT_PRESETS["dinov3-B"]})))
+        backbone, total = count_parameters(p.vision), count_parameters(p)
+        text = count_parameters(p.text)
+        f = flops(name)
+        sizes.add_row(name, f"{backbone / 1e6:.1f}", f"{(total - backbone - text) / 1e6:.1f}", f"{total / 1e6:.1f}",
+                      f"{f['backbone']:.3f}", f"{f['head']:.3f}", f"{f['total']:.3f}")
+    sizes.add_row("paper xL", "85.7", "1930", "2016", *(f"{PAPER_XL[k]:.3f}" for k in ("backbone", "head", "total")))
+    console.print(sizes)
+    console.print(f"machine load (1/5/15 min) at start {load_start}, at end {machine_load()}; "
+                  f"torch threads {torch.get_num_threads()}")
+
+
+if __name__ == "__main__":
+    main()
