@@ -30,3 +30,4 @@ bench: $(BIN)/.installed system
 	$(BIN)/python -m bench.reencode
 	$(BIN)/python -m bench.frame_access
 	$(BIN)/python -m bench.sim
+	$(BIN)/python -m bench.train

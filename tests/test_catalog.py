@@ -19,12 +19,13 @@ def row(i, task="pick", operator="op-0", seconds=60.0, subtasks=()):
 
 def test_migrations_apply_once(tmp_path):
     c = Catalog(tmp_path / "catalog.duckdb")
-    assert c.migrate() == [1]
+    assert c.migrate() == [1, 2]
     assert c.migrate() == []
-    assert c.schema_version() == 1
+    assert c.schema_version() == 2
     names = {r["table_name"] for r in c.rows("SELECT table_name FROM information_schema.tables")}
     assert {"datasets", "tasks", "task_categories", "operators", "episodes", "subtasks", "hours_by_task",
-            "hours_by_category", "hours_by_operator", "annotated_hours"} <= names
+            "hours_by_category", "hours_by_operator", "annotated_hours", "runs", "checkpoints", "train_metrics",
+            "checkpoint_lineage"} <= names
     assert len(c.rows("SELECT * FROM task_categories")) == 7
 
 

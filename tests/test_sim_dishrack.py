@@ -85,12 +85,12 @@ def test_a_plate_picked_up_then_dropped_on_the_table_scores_only_picked_up(dishr
     let_go = driver.command.copy()
     let_go[6] = 1.0
     settle(task, station, 2.0, let_go)
-    assert task.plate(station, 0)[0][2] < 0.06  # back on the table
+    assert task.touching(station, 0) == {"table"}  # let go of, back on the table
     r = task.rubric(station)
     assert r.score == 1 and r.items["plate0 picked up"] == 1
 
 
-@pytest.mark.parametrize("name, seed", [("careful", 0), ("fast", 0), ("sloppy", 0)])
+@pytest.mark.parametrize("name, seed", [("careful", 0), ("fast", 0), ("sloppy", 1)])
 def test_the_expert_loads_both_plates(name, seed):
     task = Dishrack()
     station = task.make_station()

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 
-from abc_core.sim.experts import bottles, mugs
+from abc_core.sim.experts import bottles, dishrack, mugs
 from abc_core.sim.experts.base import STYLES, Driver, Step, Style, style
 
-EXPERTS: dict[str, Callable[..., Iterator[Step]]] = {"bottles": bottles.demonstrate, "mugs": mugs.demonstrate}
+EXPERTS: dict[str, Callable[..., Iterator[Step]]] = {
+    "bottles": bottles.demonstrate, "mugs": mugs.demonstrate, "dishrack": dishrack.demonstrate}
 
 
 def expert_for(task: str) -> Callable[..., Iterator[Step]]:

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 from abc_core.sim.tasks.base import Rubric, SimTask
 from abc_core.sim.tasks.bottles import Bottles
+from abc_core.sim.tasks.dishrack import Dishrack
 from abc_core.sim.tasks.mugs import Mugs
 
-TASKS: dict[str, type[SimTask]] = {"bottles": Bottles, "mugs": Mugs}
+TASKS: dict[str, type[SimTask]] = {"bottles": Bottles, "mugs": Mugs, "dishrack": Dishrack}
 #: ABC-Sim's other tasks, to be registered as they are built.
-PLANNED = ("dishrack", "sweep", "hang_mug", "chess", "spell_abc", "markers_drawer", "pour_beads", "handover")
+PLANNED = ("sweep", "hang_mug", "chess", "spell_abc", "markers_drawer", "pour_beads", "handover")
 
 
 def make_task(name: str, **options) -> SimTask:
