@@ -35,6 +35,11 @@ class Workspace:
         return self.root / "runs"
 
     @property
+    def evals_dir(self) -> Path:
+        """Rollout videos and reports of evaluations."""
+        return self.root / "evals"
+
+    @property
     def prefect_home(self) -> Path:
         return self.root / "prefect"
 
@@ -58,6 +63,6 @@ class Workspace:
 
     def create(self) -> Workspace:
         for d in (self.root, self.cache_dir, self.checkpoints_dir, self.runs_dir, self.prefect_home,
-                  self.logs_dir, self.data_dir):
+                  self.logs_dir, self.data_dir, self.evals_dir):
             d.mkdir(parents=True, exist_ok=True)
         return self

@@ -315,3 +315,21 @@ class Catalog:
         if not rows:
             raise KeyError(f"no checkpoint {checkpoint_id!r} in the catalog")
         return rows[0]
+
+    # -- evaluation -----------------------------------------------------------------------------------------------
+    def record_trial(self, trial: dict, items: dict[str, int], max_points: dict[str, int]) -> None:
+        """A finished trial (sim): the row and its rubric breakdown, replacing an earlier record of the same id."""
+        with self.writer() as con:
+            con.execute("DELETE FROM scores WHERE trial_id = ?", [trial["trial_id"]])
+            con.execute("DELETE FROM trials WHERE trial_id = ?", [trial["trial_id"]])
+            con.execute(f"INSERT INTO trials ({', '.join(trial)}, scored_at) VALUES "
+                        f"({', '.join('?' * len(trial))}, now())", list(trial.values()))
+            con.executemany("INSERT INTO scores VALUES (?, ?, ?, ?)",
+                            [[trial["trial_id"], k, v, max_points[k]] for k, v in items.items()])
+
+    def scored_sim_trials(self, checkpoint_ids: Sequence[str], task: str) -> set[tuple[str, int]]:
+        if not checkpoint_ids:
+            return set()
+        rows = self.rows(f"SELECT checkpoint_id, seed FROM trials WHERE mode = 'sim' AND task = ? AND status = 'scored'"
+                         f" AND checkpoint_id IN ({', '.join('?' * len(checkpoint_ids))})", [task, *checkpoint_ids])
+        return {(r["checkpoint_id"], r["seed"]) for r in rows}

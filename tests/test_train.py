@@ -29,10 +29,8 @@ MICRO = PolicyConfig(vision=ViTConfig(image_size=32, patch=16, width=32, depth=1
                      text_dim=32, max_prefix=3)
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """Three synthetic episodes re-encoded into training-cache episodes, and their norm stats."""
-    root = tmp_path_factory.mktemp("train-data")
+def make_cache(root):
+    """Three synthetic episodes re-encoded into training-cache episodes under `root`, and their norm stats."""
     folders = synthetic.write_dataset(root / "raw", episodes=3, seconds=1.2, size=(64, 48), seed=4)
     refs = []
     for i, folder in enumerate(folders):
@@ -45,6 +43,11 @@ def cache(tmp_path_factory):
     path = root / "norm_stats.json"
     path.write_text(json.dumps(norm.to_json()))
     return refs, path
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return make_cache(tmp_path_factory.mktemp("train-data"))
 
 
 def job(tmp_path, cache, name="run", **train):

@@ -49,14 +49,18 @@ class SimEnv:
         return {"images": self.station.render() if self.render else {}, "state": self.station.state()}
 
     def step(self, action14: np.ndarray) -> tuple[dict, StepInfo]:
+        info = self.advance(action14)
+        return self.observation(), info
+
+    def advance(self, action14: np.ndarray) -> StepInfo:
+        """One 30 Hz step of physics and the rubric, without rendering (`step` = `advance` + `observation`)."""
         action = np.asarray(action14, dtype=np.float64)
         if action.shape != (layout.DIM,):
             raise ValueError(f"action of shape {action.shape}: expected ({layout.DIM},) in the 14-D layout")
         self.station.step(action)
         self.task.observe(self.station)
         self.steps += 1
-        info = StepInfo(self.task.rubric(self.station), self.steps, self.steps / layout.FPS, self.task.time_limit_s)
-        return self.observation(), info
+        return StepInfo(self.task.rubric(self.station), self.steps, self.steps / layout.FPS, self.task.time_limit_s)
 
     def close(self) -> None:
         self.station.close()

@@ -1,0 +1,131 @@
+"""Running a policy at 30 Hz the ABC way, on the simulator or on a robot behind the same two calls.
+
+Asynchronous action chunking with an executed-action prefix: the policy is asked for a new chunk when `prefix`
+actions of the current one are left; those `prefix` actions are what the robot executes while the new chunk is
+computed, so the new chunk is sampled with them pinned (inference-time RTC) and then continues from them for
+`horizon` more steps. Vision features are computed once per chunk and reused by all ten Euler steps."""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import cv2
+import numpy as np
+import torch
+
+from abc_core import layout
+from abc_core.data.norm import NormStats
+from abc_core.models.policy import ABCPolicy, compose_prompt
+
+
+class Robot(Protocol):
+    """What a hardware driver implements to be run by `run_episode`."""
+
+    def get_observation(self) -> dict:
+        """{"images": {"top", "left", "right"}: (H, W, 3) uint8 RGB, "state": (14,) joints and grippers}"""
+
+    def send_action(self, action14: np.ndarray) -> None:
+        """Absolute joint targets (gripper in [0, 1], 1 = open), held until the next call (30 Hz)."""
+
+
+class Policy(Protocol):
+    def reset(self) -> None: ...
+
+    def act(self, observation: dict) -> np.ndarray: ...
+
+
+@dataclass
+class Timings:
+    """Seconds spent in each part of a rollout."""
+
+    policy: float = 0.0
+    physics: float = 0.0
+    render: float = 0.0
+
+    def add(self, other: Timings) -> None:
+        self.policy += other.policy
+        self.physics += other.physics
+        self.render += other.render
+
+
+@dataclass
+class ChunkingPolicy:
+    """A trained ABC-DiT behind `act(observation) -> action14`."""
+
+    policy: ABCPolicy
+    norm: NormStats
+    prompt: str
+    prefix: int = 1  #: actions of the running chunk pinned into the next one (the paper found 1 beat 4)
+    horizon: int = 8  #: new actions executed from each chunk before the next inference
+    operator: str = ""  #: optional conditioning appended to the prompt
+    subtask: str = ""
+    steps: int = 10
+    seed: int = 0
+    device: str = "cpu"
+    chunks: int = field(default=0, init=False)
+
+    def __post_init__(self):
+        chunk = self.policy.config.chunk
+        if not 0 <= self.prefix < chunk or not 1 <= self.horizon <= chunk - self.prefix:
+            raise ValueError(f"prefix {self.prefix} and horizon {self.horizon} must fit a {chunk}-step chunk")
+        self.policy.eval().to(self.device)
+        self.reset()
+
+    def reset(self) -> None:
+        self._queue: deque[np.ndarray] = deque()  # normalized actions still to execute
+        self._generator = torch.Generator().manual_seed(self.seed)
+        self.chunks = 0
+
+    def _images(self, observation: dict) -> torch.Tensor:
+        size = self.policy.config.vision.image_size
+        views = []
+        for role in layout.CAMERA_ROLES:
+            image = observation["images"][role]
+            if image.shape[0] != size or image.shape[1] != size:
+                image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+            views.append(image.transpose(2, 0, 1))
+        return torch.from_numpy(np.stack(views)[None]).to(self.device)
+
+    @torch.no_grad()
+    def _replan(self, observation: dict) -> None:
+        state = torch.from_numpy(self.norm.state.normalize(observation["state"]).astype(np.float32))[None]
+        prompt = compose_prompt(self.prompt, self.operator, self.subtask)
+        cond = self.policy.encode(self._images(observation), state.to(self.device), [prompt])
+        pinned = list(self._queue)[: self.prefix]
+        prefix = torch.from_numpy(np.stack(pinned)[None]).float().to(self.device) if pinned else None
+        chunk = self.policy.sample(cond, prefix, steps=self.steps, generator=self._generator)[0].cpu().numpy()
+        self._queue = deque([*pinned, *chunk[len(pinned): len(pinned) + self.horizon]])
+        self.chunks += 1
+
+    def act(self, observation: dict) -> np.ndarray:
+        if len(self._queue) <= self.prefix:
+            self._replan(observation)
+        return self.norm.actions.unnormalize(self._queue.popleft().astype(np.float64))
+
+
+@dataclass
+class Trace:
+    actions: list[np.ndarray] = field(default_factory=list)
+    timings: Timings = field(default_factory=Timings)
+
+
+def run_episode(robot: Robot, policy: Policy, max_steps: int, on_step: Callable[[int], bool] | None = None
+                ) -> Trace:
+    """Observe, act, send at 30 Hz for up to `max_steps` steps; `on_step(step)` returning True stops early
+    (the simulator's rubric says the task is done)."""
+    policy.reset()
+    trace = Trace()
+    for step in range(max_steps):
+        observation = robot.get_observation()
+        t0 = time.perf_counter()
+        action = policy.act(observation)
+        trace.timings.policy += time.perf_counter() - t0
+        robot.send_action(action)
+        trace.actions.append(action)
+        if on_step is not None and on_step(step):
+            break
+    return trace

@@ -1,0 +1,155 @@
+"""Evaluation in simulation: the simulator behind the `Robot` protocol, reference policies (the scripted expert,
+a do-nothing one), and one seeded trial of any policy with its rubric breakdown, timings and rollout video."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+
+from abc_core.eval.runner import ChunkingPolicy, Policy, Timings, run_episode
+from abc_core.sim.env import RolloutVideo, SimEnv, StepInfo, make_env
+from abc_core.sim.experts import Driver, expert_for, style
+from abc_core.sim.tasks import make_task
+
+
+class SimRobot:
+    """A `SimEnv` as a robot: observations rendered after every step; time in physics and rendering counted."""
+
+    def __init__(self, env: SimEnv, video: RolloutVideo | None = None):
+        self.env, self.video = env, video
+        self.timings = Timings()
+        self.info: StepInfo | None = None
+        self._observation: dict | None = None
+
+    def start(self, seed: int) -> None:
+        t0 = time.perf_counter()
+        self._observation = self.env.reset(seed)
+        self.timings.render += time.perf_counter() - t0
+        self.info = None
+
+    def get_observation(self) -> dict:
+        return self._observation
+
+    def send_action(self, action14: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        self.info = self.env.advance(action14)
+        t1 = time.perf_counter()
+        self._observation = self.env.observation()
+        self.timings.physics += t1 - t0
+        self.timings.render += time.perf_counter() - t1
+        if self.video is not None:
+            self.video.add(self._observation["images"], self.info)
+
+
+class ExpertPolicy:
+    """The task's scripted expert as a policy (it reads the objects from the simulator, as a watching
+    teleoperator would); after its last phase it holds its last command."""
+
+    def __init__(self, env: SimEnv, style_name: str = "careful", seed: int = 0):
+        self.env, self.style_name, self.seed = env, style_name, seed
+        self.reset()
+
+    def reset(self) -> None:
+        driver = Driver(self.env.station, style(self.style_name), np.random.default_rng(self.seed))
+        self._steps = expert_for(self.env.task.name)(self.env.task, driver)
+        self._last = None
+
+    def act(self, observation: dict) -> np.ndarray:
+        step = next(self._steps, None)
+        if step is not None:
+            self._last = step[0]
+        return self._last if self._last is not None else observation["state"].copy()
+
+
+class IdlePolicy:
+    """Holds the pose it started in: the floor every task's score is measured against."""
+
+    def reset(self) -> None:
+        self._hold = None
+
+    def act(self, observation: dict) -> np.ndarray:
+        if self._hold is None:
+            self._hold = observation["state"].copy()
+        return self._hold
+
+
+@dataclass
+class TrialResult:
+    task: str
+    seed: int
+    items: dict[str, int]
+    score: int
+    max_score: int
+    progress: float
+    strict_success: bool
+    duration_s: float
+    steps: int
+    time_limit_s: float
+    timings: Timings = field(default_factory=Timings)
+    video: str | None = None
+
+
+def parse_task(spec: str) -> tuple[str, dict]:
+    """"bottles" or "bottles:bottles=1,other=x" -> (name, options): how evaluations name task variants."""
+    name, _, rest = spec.partition(":")
+    options = {}
+    for pair in filter(None, rest.split(",")):
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise ValueError(f"task {spec!r}: expected name:key=value,...")
+        options[key] = int(value) if value.lstrip("-").isdigit() else value
+    return name, options
+
+
+def run_trial(task: str, seed: int, make_policy: Callable[[SimEnv], Policy], *, video: Path | None = None,
+              image_size: int = 224, render_profile: str = "fast", task_options: dict | None = None,
+              max_seconds: float | None = None) -> TrialResult:
+    """One seeded trial until strict success or the task's time limit (or `max_seconds`, if shorter)."""
+    env = make_env(task, seed, render_profile, image_size, **(task_options or {}))
+    recorder = RolloutVideo(video) if video is not None else None
+    robot = SimRobot(env, recorder)
+    try:
+        robot.start(seed)
+        policy = make_policy(env)
+        limit = round(min(env.task.time_limit_s, max_seconds or float("inf")) * 30)
+        trace = run_episode(robot, policy, limit, on_step=lambda _: robot.info.done)
+    finally:
+        if recorder is not None:
+            recorder.close()
+        env.close()
+    info = robot.info
+    timings = robot.timings
+    timings.policy = trace.timings.policy
+    r = info.rubric
+    return TrialResult(task, seed, dict(r.items), r.score, r.max_score, r.progress, r.strict_success, info.time_s,
+                       info.step, info.time_limit_s, timings, str(video) if video else None)
+
+
+def checkpoint_policy(checkpoint: str | Path, prefix: int = 1, horizon: int = 8, operator: str = "",
+                      subtask: str = "", seed: int = 0) -> Callable[[SimEnv], ChunkingPolicy]:
+    """A policy factory for `run_trial` from a checkpoint folder (loaded once per process)."""
+    from abc_core.train.checkpoint import load_checkpoint
+
+    loaded = load_checkpoint(checkpoint)
+
+    def make(env: SimEnv) -> ChunkingPolicy:
+        return ChunkingPolicy(loaded.policy, loaded.norm, env.task.prompt, prefix=prefix, horizon=horizon,
+                              operator=operator, subtask=subtask, seed=seed)
+
+    return make
+
+
+@cache
+def rubric_template(task: str, **task_options) -> dict[str, int]:
+    """A task's rubric items and the points each is worth (what a real-robot operator scores)."""
+    sim_task = make_task(task, **task_options)
+    station = sim_task.make_station()
+    sim_task.reset(station, 0)
+    items = sim_task.rubric(station).items
+    station.close()
+    return dict.fromkeys(items, 1)

@@ -1,0 +1,52 @@
+"""Evaluation tasks: one sim trial of a checkpoint (recorded in the catalog with its rubric breakdown), and the
+score table as a Prefect artifact."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from prefect import task
+from prefect.artifacts import create_table_artifact
+from prefect.cache_policies import NONE
+
+from abc_core.eval.sim import checkpoint_policy, parse_task, rubric_template, run_trial
+from catalog import Catalog
+
+
+def sim_trial_id(checkpoint_id: str, task: str, seed: int) -> str:
+    return f"sim/{checkpoint_id}/{task}/{seed}"
+
+
+@task(name="sim-trial", cache_policy=NONE, retries=1)
+def sim_trial(catalog_path: str, checkpoint_id: str, checkpoint_path: str, task_spec: str, seed: int,
+              video: str | None, runner: dict) -> dict:
+    name, options = parse_task(task_spec)
+    make_policy = checkpoint_policy(checkpoint_path, prefix=runner["prefix"], horizon=runner["horizon"],
+                                    operator=runner.get("operator", ""), seed=seed)
+    from abc_core.train.checkpoint import load_checkpoint
+
+    image_size = load_checkpoint(checkpoint_path).policy.config.vision.image_size
+    result = run_trial(name, seed, make_policy, video=Path(video) if video else None, image_size=image_size,
+                       render_profile=runner.get("profile", "fast"), task_options=options,
+                       max_seconds=runner.get("max_seconds"))
+    row = {"trial_id": sim_trial_id(checkpoint_id, task_spec, seed), "checkpoint_id": checkpoint_id,
+           "task": task_spec, "mode": "sim", "seed": seed, "status": "scored", "score": result.score,
+           "max_score": result.max_score, "progress": result.progress, "strict_success": result.strict_success,
+           "duration_s": result.duration_s, "time_limit_s": result.time_limit_s, "video": result.video,
+           "config": json.dumps(runner | {"image_size": image_size})}
+    Catalog(Path(catalog_path)).record_trial(row, result.items, rubric_template(name, **options))
+    t = result.timings
+    return row | {"items": result.items, "timings": {"policy": t.policy, "physics": t.physics, "render": t.render}}
+
+
+@task(name="publish-scores", cache_policy=NONE)
+def publish_scores(catalog_path: str, checkpoint_ids: list[str], key: str = "sim-scores") -> list[dict]:
+    if not checkpoint_ids:
+        return []
+    rows = Catalog(Path(catalog_path)).rows(
+        f"SELECT checkpoint_id, task, mode, trials, round(strict_success, 3) AS strict_success, "
+        f"round(progress, 3) AS progress FROM checkpoint_scores WHERE checkpoint_id IN "
+        f"({', '.join('?' * len(checkpoint_ids))}) ORDER BY ALL", checkpoint_ids)
+    create_table_artifact(key=key, table=rows, description="strict success and progress per checkpoint and task")
+    return rows
