@@ -1,5 +1,4 @@
-# Deployments of the pipeline's flows. Later stages (sim-eval, the scheduled sim-eval sweep,
-# real-eval-queue, finetune, dagger-round) are added here as they land.
+# Deployments of the pipeline's flows. Later stages (finetune, dagger-round) are added here as they land.
 # On a cluster: `prefect work-pool create abc --type process`, `prefect deploy --all`, then `prefect worker start -p abc`
 # on each machine that holds the workspace ($ABC_HOME).
 name: abc-pipeline
@@ -31,4 +30,21 @@ deployments:
     entrypoint: flows/pretrain.py:pretrain
     description: pretrain ABC-DiT on catalog episodes (SQL selection or mixture); reruns resume
     parameters: {preset: tiny, conditioning: xattn, steps: 2000, batch_size: 32}
+    work_pool: {name: abc}
+  - name: default
+    entrypoint: flows/sim_eval.py:sim_eval
+    description: score checkpoints × tasks × seeded trials in simulation (rubric breakdown, rollout videos)
+    parameters: {tasks: ["bottles:bottles=1"], trials: 10, workers: 2}
+    work_pool: {name: abc}
+  - name: default
+    entrypoint: flows/sim_eval.py:sim_eval_sweep
+    description: every 15 minutes, sim-evaluate the kept checkpoints that have no sim results yet
+    parameters: {tasks: ["bottles:bottles=1"], trials: 10, workers: 2}
+    schedules:
+      - interval: 900
+    work_pool: {name: abc}
+  - name: default
+    entrypoint: flows/real_eval.py:real_eval_queue
+    description: queue real-robot trials per checkpoint and task; interactive=true pauses for each rubric
+    parameters: {checkpoints: [], tasks: ["bottles"], trials: 10}
     work_pool: {name: abc}

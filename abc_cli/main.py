@@ -11,6 +11,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from abc_cli.evaluation import real_eval as real_eval_app
+from abc_cli.evaluation import report as report_app
+from abc_cli.evaluation import sim_eval as sim_eval_command
 from abc_cli.sim import app as sim_app
 from abc_core.workspace import Workspace
 
@@ -22,6 +25,9 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False)
 console = Console()
 app.add_typer(sim_app, name="sim")
+app.add_typer(real_eval_app, name="real-eval")
+app.add_typer(report_app, name="report")
+app.command("sim-eval")(sim_eval_command)
 
 
 @app.callback()

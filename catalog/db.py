@@ -30,6 +30,10 @@ class ReadOnlyViolation(RuntimeError):
     pass
 
 
+class ScoreRejected(ValueError):
+    """A real-robot score that cannot be taken (unknown trial, scored twice, an item out of range)."""
+
+
 @dataclass(frozen=True)
 class EpisodeRow:
     dataset: str
@@ -333,3 +337,50 @@ class Catalog:
         rows = self.rows(f"SELECT checkpoint_id, seed FROM trials WHERE mode = 'sim' AND task = ? AND status = 'scored'"
                          f" AND checkpoint_id IN ({', '.join('?' * len(checkpoint_ids))})", [task, *checkpoint_ids])
         return {(r["checkpoint_id"], r["seed"]) for r in rows}
+
+    def queue_real_trials(self, checkpoint_id: str, task: str, trials: int, items: dict[str, int],
+                          time_limit_s: float, config: dict | None = None) -> list[str]:
+        """`trials` more real-robot trials of a checkpoint on a task, numbered after those already queued."""
+        self.checkpoint(checkpoint_id)  # refuses an unknown checkpoint
+        with self.writer() as con:
+            start = con.execute("SELECT coalesce(max(seed) + 1, 0) FROM trials WHERE mode = 'real' AND "
+                                "checkpoint_id = ? AND task = ?", [checkpoint_id, task]).fetchone()[0]
+            ids = [f"real/{checkpoint_id}/{task}/{n}" for n in range(start, start + trials)]
+            con.executemany("INSERT INTO trials (trial_id, checkpoint_id, task, mode, seed, status, max_score, "
+                            "time_limit_s, config) VALUES (?, ?, ?, 'real', ?, 'queued', ?, ?, ?)",
+                            [[t, checkpoint_id, task, start + i, sum(items.values()), time_limit_s,
+                              json.dumps({"items": items, **(config or {})})] for i, t in enumerate(ids)])
+        return ids
+
+    def next_real_trial(self) -> dict | None:
+        rows = self.rows("SELECT * FROM trials WHERE mode = 'real' AND status = 'queued' "
+                         "ORDER BY queued_at, checkpoint_id, task, seed LIMIT 1")
+        return rows[0] if rows else None
+
+    def score_real_trial(self, trial_id: str, points: dict[str, int], operator: str | None = None,
+                         duration_s: float | None = None) -> dict:
+        """Record an operator's rubric entry; everything is checked before anything is written."""
+        with self.writer() as con:
+            found = con.execute("SELECT status, config, max_score FROM trials WHERE trial_id = ? AND mode = 'real'",
+                                [trial_id]).fetchone()
+            if found is None:
+                raise ScoreRejected(f"unknown trial {trial_id!r} (see `abc real-eval list`)")
+            status, config, _ = found
+            if status != "queued":
+                raise ScoreRejected(f"trial {trial_id} is already {status}; a trial is scored once")
+            items = json.loads(config)["items"]
+            unknown = sorted(set(points) - set(items))
+            missing = sorted(set(items) - set(points))
+            if unknown or missing:
+                raise ScoreRejected(f"trial {trial_id}: unknown items {unknown}, missing items {missing}; "
+                                    f"expected {list(items)}")
+            for item, value in points.items():
+                if not 0 <= int(value) <= items[item]:
+                    raise ScoreRejected(f"trial {trial_id}: item {item!r} = {value} is outside 0..{items[item]}")
+            score, total = sum(int(v) for v in points.values()), sum(items.values())
+            con.execute("UPDATE trials SET status = 'scored', score = ?, progress = ?, strict_success = ?, "
+                        "duration_s = ?, operator = ?, scored_at = now() WHERE trial_id = ?",
+                        [score, score / total, score == total, duration_s, operator, trial_id])
+            con.executemany("INSERT INTO scores VALUES (?, ?, ?, ?)",
+                            [[trial_id, k, int(v), items[k]] for k, v in points.items()])
+        return {"trial_id": trial_id, "score": score, "max_score": total, "strict_success": score == total}

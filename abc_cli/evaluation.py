@@ -1,0 +1,128 @@
+"""`abc sim-eval`, `abc real-eval queue | next | score | list` and `abc report eval`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from abc_core.workspace import Workspace
+
+real_eval = typer.Typer(help="Real-robot trials: queue them, take the next, enter its rubric, list them.",
+                        no_args_is_help=True, add_completion=False)
+report = typer.Typer(help="Reports over the catalog.", no_args_is_help=True, add_completion=False)
+console = Console()
+
+
+def _catalog():
+    from catalog import Catalog
+
+    return Catalog(Workspace.from_env().create().catalog_path)
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+def _table(rows: list[dict], title: str) -> None:
+    table = Table(title=title)
+    for column in rows[0] if rows else []:
+        table.add_column(column)
+    for r in rows:
+        table.add_row(*[f"{v:.3f}" if isinstance(v, float) else ("" if v is None else str(v)) for v in r.values()])
+    console.print(table)
+
+
+def sim_eval(checkpoint: list[str] = typer.Option([], "--checkpoint", "-c", help="catalog ids (default: all kept)"),
+             task: list[str] = typer.Option(["bottles"], "--task", "-t", help='e.g. "bottles:bottles=1", "mugs"'),
+             trials: int = typer.Option(10, "--trials", "-n"), videos: int = typer.Option(2, "--videos"),
+             prefix: int = typer.Option(1, "--prefix"), horizon: int = typer.Option(8, "--horizon"),
+             workers: int = typer.Option(2, "--workers", "-j")) -> None:
+    """Score checkpoints in simulation (the sim-eval flow); trials already scored are not run again."""
+    from flows.sim_eval import sim_eval as flow
+
+    out = flow(checkpoint or None, task, trials, videos=videos, prefix=prefix, horizon=horizon, workers=workers)
+    _table(out["scores"], f"sim scores ({out['trials_run']} trials run)")
+
+
+@real_eval.command("queue")
+def queue(checkpoint: list[str] = typer.Option(..., "--checkpoint", "-c"),
+          task: list[str] = typer.Option(["bottles"], "--task", "-t"), trials: int = typer.Option(10, "--trials")):
+    """Queue TRIALS real-robot trials per checkpoint and task."""
+    from abc_core.eval.sim import parse_task, rubric_template
+    from abc_core.sim.tasks import make_task
+
+    catalog = _catalog()
+    for spec in task:
+        try:
+            name, options = parse_task(spec)
+            items, limit = rubric_template(name, **options), make_task(name, **options).time_limit_s
+            for c in checkpoint:
+                ids = catalog.queue_real_trials(c, spec, trials, items, limit)
+                console.print(f"queued {len(ids)} trials of {c} on {spec}")
+        except (KeyError, ValueError) as e:
+            _fail(str(e).strip("'\""))
+
+
+@real_eval.command("next")
+def next_trial() -> None:
+    """The next trial to run, with its rubric items and time limit."""
+    trial = _catalog().next_real_trial()
+    if trial is None:
+        console.print("no queued real trials")
+        return
+    import json
+
+    items = json.loads(trial["config"])["items"]
+    console.print(f"trial {trial['trial_id']}\ncheckpoint {trial['checkpoint_id']}, task {trial['task']}, "
+                  f"time limit {trial['time_limit_s']:.0f} s\nrubric items (points each):")
+    for item, top in items.items():
+        console.print(f"  {item}: 0..{top}")
+    example = " ".join(f'--item "{i}=1"' for i in items)
+    console.print(f"then: abc real-eval score {trial['trial_id']} {example} --operator NAME")
+
+
+@real_eval.command("score")
+def score(trial_id: str, item: list[str] = typer.Option([], "--item", "-i", help='"ITEM=POINTS", once per item'),
+          operator: str | None = typer.Option(None, "--operator"),
+          duration: float | None = typer.Option(None, "--duration", help="seconds the trial took")) -> None:
+    """Enter a trial's rubric; a bad entry is refused whole, with the reason, and nothing is written."""
+    from catalog import ScoreRejected
+
+    points = {}
+    for entry in item:
+        name, sep, value = entry.rpartition("=")
+        if not sep or not value.strip().lstrip("-").isdigit():
+            _fail(f"--item {entry!r}: expected ITEM=POINTS")
+        points[name.strip()] = int(value)
+    try:
+        result = _catalog().score_real_trial(trial_id, points, operator, duration)
+    except ScoreRejected as e:
+        _fail(str(e))
+    console.print(f"{trial_id}: {result['score']}/{result['max_score']}"
+                  f"{' (strict success)' if result['strict_success'] else ''}")
+
+
+@real_eval.command("list")
+def list_trials(status: str | None = typer.Option(None, "--status", help="queued or scored")) -> None:
+    """Real trials and their scores."""
+    where, params = ("AND status = ?", [status]) if status else ("", [])
+    rows = _catalog().rows(f"SELECT trial_id, status, score, max_score, operator, scored_at FROM trials "
+                           f"WHERE mode = 'real' {where} ORDER BY queued_at, trial_id", params)
+    _table(rows, "real trials")
+
+
+@report.command("eval")
+def report_eval(task: str | None = typer.Option(None, "--task", "-t"),
+                out: Path | None = typer.Option(None, "--out", help="default: $ABC_HOME/evals/report")) -> None:
+    """Sim vs real success and progress per checkpoint with Pearson/Spearman r, offline metrics vs success."""
+    from abc_core.eval.report import eval_report
+
+    out = out or Workspace.from_env().create().evals_dir / "report"
+    result = eval_report(_catalog(), out, task)
+    _table(result["rows"], "checkpoints")
+    _table([{"pair": k, **v} for k, v in result["correlations"].items()], "correlations")
+    console.print(f"scatter plots: {result['plot']}")
