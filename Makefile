@@ -31,3 +31,4 @@ bench: $(BIN)/.installed system
 	$(BIN)/python -m bench.frame_access
 	$(BIN)/python -m bench.sim
 	$(BIN)/python -m bench.train
+	$(BIN)/python -m bench.eval
