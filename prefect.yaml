@@ -1,4 +1,4 @@
-# Deployments of the pipeline's flows. Later stages (finetune, dagger-round) are added here as they land.
+# Deployments of the pipeline's flows. The dagger-round stage is added here when it lands.
 # On a cluster: `prefect work-pool create abc --type process`, `prefect deploy --all`, then `prefect worker start -p abc`
 # on each machine that holds the workspace ($ABC_HOME).
 name: abc-pipeline
@@ -47,4 +47,9 @@ deployments:
     entrypoint: flows/real_eval.py:real_eval_queue
     description: queue real-robot trials per checkpoint and task; interactive=true pauses for each rubric
     parameters: {checkpoints: [], tasks: ["bottles"], trials: 10}
+    work_pool: {name: abc}
+  - name: default
+    entrypoint: flows/finetune.py:finetune
+    description: finetune a catalog checkpoint on SQL-selected episodes (LR 1e-5); checkpoints record the parent
+    parameters: {checkpoint: "", steps: 1000}
     work_pool: {name: abc}

@@ -241,6 +241,29 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
 
 
 @app.command()
+def finetune(checkpoint: str = typer.Argument(..., help="catalog id of the parent, e.g. run/step_0002000"),
+             dataset: list[str] = typer.Option([], "--dataset", "-d"),
+             where: str | None = typer.Option(None, "--where", help="SQL predicate over usable_episodes"),
+             steps: int = typer.Option(1000, "--steps"), batch_size: int = typer.Option(32, "--batch-size"),
+             lr: float = typer.Option(1e-5, "--lr"), warmup_steps: int = typer.Option(1000, "--warmup-steps"),
+             eval_every: int = typer.Option(100, "--eval-every"),
+             checkpoint_every: int = typer.Option(500, "--checkpoint-every"),
+             nproc: int = typer.Option(1, "--nproc"), run_name: str | None = typer.Option(None, "--run-name")) -> None:
+    """Finetune a checkpoint on SQL-selected episodes (the `finetune` flow); its checkpoints record the parent."""
+    from catalog import Catalog
+
+    try:
+        Catalog(Workspace.from_env().create().catalog_path).checkpoint(checkpoint)
+    except KeyError as e:
+        _fail(str(e).strip("'\""))
+    from flows.finetune import finetune as flow
+
+    console.print(flow(checkpoint, dataset or None, where, steps=steps, batch_size=batch_size, lr=lr,
+                       warmup_steps=warmup_steps, eval_every=eval_every, checkpoint_every=checkpoint_every,
+                       nproc=nproc, run_name=run_name))
+
+
+@app.command()
 def demo(episodes: int = typer.Option(6, help="synthetic episodes to generate"),
          seconds: float = typer.Option(8.0, help="mean episode length")) -> None:
     """Generate a small dataset, prepare it (ingest → re-encode → index), and summarise the catalog."""

@@ -30,8 +30,9 @@ def run_id_for(kind: str, preset: str, conditioning: str, spec: dict) -> str:
 
 @task(name="select-training-data", cache_policy=NONE)
 def select_training_data(catalog_path: str, run_dir: str, where: str | None, datasets: list[str] | None,
-                         mixture: dict[str, float] | None) -> dict:
-    """The indexed train and val episodes matching the selection, and norm stats over the train episodes."""
+                         mixture: dict[str, float] | None, norm_stats: str | None = None) -> dict:
+    """The indexed train and val episodes matching the selection, and the run's norm stats: over the train
+    episodes, or a copy of `norm_stats` (a finetune keeps its parent's normalization)."""
     catalog = Catalog(Path(catalog_path))
     names = list(datasets or []) + [d for d in (mixture or {}) if d not in (datasets or [])]
     train_rows = catalog.select_episodes(where, datasets=names or None, split="train")
@@ -40,10 +41,14 @@ def select_training_data(catalog_path: str, run_dir: str, where: str | None, dat
         raise ValueError(f"no indexed training episodes match where={where!r} datasets={names or 'all'}")
     norm_path = Path(run_dir) / "norm_stats.json"
     if not norm_path.is_file():  # fixed for the run: a resumed run keeps the stats it started with
-        norm = compute_norm_stats(CacheEpisode(r["cache_uri"]).states_actions() for r in train_rows)
+        if norm_stats:
+            text = Path(norm_stats).read_text()
+        else:
+            text = json.dumps(compute_norm_stats(CacheEpisode(r["cache_uri"]).states_actions()
+                                                 for r in train_rows).to_json())
         norm_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = norm_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(norm.to_json()))
+        tmp.write_text(text)
         tmp.replace(norm_path)
     get_run_logger().info("%d train and %d val episodes", len(train_rows), len(val_rows))
     return {"train": train_rows, "val": val_rows, "norm_stats": str(norm_path)}

@@ -43,6 +43,20 @@ def test_pretrain_selects_by_sql_trains_and_resumes(workspace, tmp_path):
     assert any(k.startswith("checkpoints-pretrain-tiny") for k in keys)
     assert any(k.startswith("loss-curves-pretrain-tiny") for k in keys)
 
+    from flows.finetune import finetune
+
+    parent = summary["last"]
+    tuned = finetune(parent, datasets=["demo"], where="operator_id = 'op-1'", steps=2, batch_size=2, warmup_steps=1,
+                     eval_every=2, checkpoint_every=2)
+    child = catalog.rows("SELECT * FROM checkpoints WHERE run_id = ?", [tuned["run_id"]])[0]
+    assert child["parent"] == parent and child["preset"] == "tiny"
+    assert catalog.rows("SELECT kind, parent FROM runs WHERE run_id = ?", [tuned["run_id"]])[0] == {
+        "kind": "finetune", "parent": parent}
+    lineage = catalog.rows("SELECT ancestor FROM checkpoint_lineage WHERE checkpoint_id = ?", [child["checkpoint_id"]])
+    assert [r["ancestor"] for r in lineage] == [parent]
+    parent_norm = (workspace.runs_dir / run["run_id"] / "norm_stats.json").read_text()
+    assert (workspace.runs_dir / tuned["run_id"] / "norm_stats.json").read_text() == parent_norm  # kept
+
 
 def test_train_cli_refuses_bad_parameters_before_any_work(workspace):
     runner = CliRunner()
