@@ -77,6 +77,7 @@ class ChunkingPolicy:
 
     def reset(self) -> None:
         self._queue: deque[np.ndarray] = deque()  # normalized actions still to execute
+        self._executed = 0
         self._generator = torch.Generator().manual_seed(self.seed)
         self.chunks = 0
 
@@ -101,9 +102,20 @@ class ChunkingPolicy:
         self._queue = deque([*pinned, *chunk[len(pinned): len(pinned) + self.horizon]])
         self.chunks += 1
 
+    def handoff(self, executed: np.ndarray | None) -> None:
+        """Control comes back from a teleoperator: the next chunk continues from `executed` (d, 14), the last
+        actions the robot carried out, pinned as its prefix."""
+        self._queue = deque()
+        if executed is not None and self.prefix:
+            self._queue.extend(self.norm.actions.normalize(np.asarray(executed, float))[-self.prefix:])
+        self._executed = len(self._queue)  # pinned, but already carried out: not to be sent again
+
     def act(self, observation: dict) -> np.ndarray:
         if len(self._queue) <= self.prefix:
             self._replan(observation)
+        for _ in range(self._executed):
+            self._queue.popleft()
+        self._executed = 0
         return self.norm.actions.unnormalize(self._queue.popleft().astype(np.float64))
 
 

@@ -1,0 +1,55 @@
+"""The passive-leader mapping (the ABC paper's intervention method, no motors in the leader arms): when an
+intervention starts, take the forward kinematics of leader and follower; at every step, apply the leader tool's
+motion since then to the follower's start pose — its translation in the world frame, its rotation about the tool
+point — and solve the follower's joints with mink IK. Grippers follow the leader's directly."""
+
+from __future__ import annotations
+
+import mink
+import numpy as np
+
+from abc_core import layout
+from abc_core.sim.ik import BimanualIK
+from abc_core.sim.station import SIDES
+
+GRIPPERS = list(layout.GRIPPER_INDICES)
+
+
+class LeaderMapping:
+    def __init__(self, ik: BimanualIK, leader_ik: BimanualIK | None = None):
+        """`ik`: the follower's kinematics; `leader_ik`: the leader's (the same arms by default)."""
+        self.ik, self.leader_ik = ik, leader_ik or ik
+        self._leader_start: dict[str, mink.SE3] = {}
+        self._follower_start: dict[str, mink.SE3] = {}
+        self._joints: np.ndarray | None = None
+
+    @property
+    def engaged(self) -> bool:
+        return self._joints is not None
+
+    def start(self, leader14: np.ndarray, follower14: np.ndarray) -> None:
+        """The intervention begins: remember both arms' tool poses."""
+        leader, follower = np.asarray(leader14, float), np.asarray(follower14, float)
+        self._leader_start = {s: self.leader_ik.tcp_pose(leader, s) for s in SIDES}
+        self._follower_start = {s: self.ik.tcp_pose(follower, s) for s in SIDES}
+        self._joints = follower.copy()
+
+    def follower_pose(self, leader14: np.ndarray, side: str) -> mink.SE3:
+        now, start = self.leader_ik.tcp_pose(np.asarray(leader14, float), side), self._leader_start[side]
+        base = self._follower_start[side]
+        rotation = now.rotation() @ start.rotation().inverse() @ base.rotation()
+        return mink.SE3.from_rotation_and_translation(
+            rotation, base.translation() + now.translation() - start.translation())
+
+    def step(self, leader14: np.ndarray) -> np.ndarray:
+        """The follower's 14-D joint targets for the leader's current joints."""
+        if self._joints is None:
+            raise RuntimeError("LeaderMapping.step before start: no intervention is running")
+        targets = {side: self.follower_pose(leader14, side) for side in SIDES}
+        self._joints = self.ik.solve(self._joints, targets)  # warm-started from the last solution
+        out = self._joints.copy()
+        out[GRIPPERS] = np.asarray(leader14, float)[GRIPPERS]
+        return out
+
+    def stop(self) -> None:
+        self._joints = None
