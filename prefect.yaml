@@ -1,4 +1,4 @@
-# Deployments of the pipeline's flows. The dagger-round stage is added here when it lands.
+# Deployments of every stage of the pipeline.
 # On a cluster: `prefect work-pool create abc --type process`, `prefect deploy --all`, then `prefect worker start -p abc`
 # on each machine that holds the workspace ($ABC_HOME).
 name: abc-pipeline
@@ -52,4 +52,9 @@ deployments:
     entrypoint: flows/finetune.py:finetune
     description: finetune a catalog checkpoint on SQL-selected episodes (LR 1e-5); checkpoints record the parent
     parameters: {checkpoint: "", steps: 1000}
+    work_pool: {name: abc}
+  - name: default
+    entrypoint: flows/dagger_round.py:dagger_round
+    description: one DAgger round in sim (expert watching through a simulated passive leader), 80:10:10 training
+    parameters: {task: "bottles:bottles=1", episodes: 4, steps: 200}
     work_pool: {name: abc}

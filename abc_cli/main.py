@@ -264,6 +264,26 @@ def finetune(checkpoint: str = typer.Argument(..., help="catalog id of the paren
 
 
 @app.command()
+def dagger(checkpoint: str | None = typer.Argument(None, help="where to start (default: the last round's result)"),
+           task: str = typer.Option("bottles:bottles=1", "--task", "-t"),
+           episodes: int = typer.Option(4, "--episodes", "-n"), steps: int = typer.Option(200, "--steps"),
+           batch_size: int = typer.Option(8, "--batch-size"), eval_trials: int = typer.Option(4, "--eval-trials"),
+           stall_s: float = typer.Option(6.0, "--stall-s", help="the expert takes over after this long without "
+                                         "progress"),
+           workers: int = typer.Option(2, "--workers", "-j")) -> None:
+    """One DAgger round in simulation (the `dagger-round` flow): rollouts with the expert watching, 80:10:10
+    training from the checkpoint, sim scores before and after, all in the catalog."""
+    from flows.dagger_round import dagger_round
+
+    try:
+        row = dagger_round(checkpoint, task, episodes, steps=steps, batch_size=batch_size, eval_trials=eval_trials,
+                           stall_s=stall_s, workers=workers)
+    except (KeyError, ValueError) as e:
+        _fail(str(e).strip("'\""))
+    console.print(row)
+
+
+@app.command()
 def demo(episodes: int = typer.Option(6, help="synthetic episodes to generate"),
          seconds: float = typer.Option(8.0, help="mean episode length")) -> None:
     """Generate a small dataset, prepare it (ingest → re-encode → index), and summarise the catalog."""

@@ -384,3 +384,13 @@ class Catalog:
             con.executemany("INSERT INTO scores VALUES (?, ?, ?, ?)",
                             [[trial_id, k, int(v), items[k]] for k, v in points.items()])
         return {"trial_id": trial_id, "score": score, "max_score": total, "strict_success": score == total}
+
+    # -- DAgger ---------------------------------------------------------------------------------------------------
+    def next_round(self, task: str) -> int:
+        return self.rows("SELECT coalesce(max(round), 0) + 1 AS n FROM dagger_rounds WHERE task = ?", [task])[0]["n"]
+
+    def record_round(self, row: dict) -> None:
+        with self.writer() as con:
+            con.execute("DELETE FROM dagger_rounds WHERE round_id = ?", [row["round_id"]])
+            con.execute(f"INSERT INTO dagger_rounds ({', '.join(row)}) VALUES ({', '.join('?' * len(row))})",
+                        list(row.values()))

@@ -9,7 +9,7 @@ from datetime import datetime
 import pytest
 
 from catalog import Catalog, CatalogLocked, ReadOnlyViolation
-from catalog.db import EpisodeRow
+from catalog.db import MIGRATIONS, EpisodeRow
 
 
 def row(i, task="pick", operator="op-0", seconds=60.0, subtasks=()):
@@ -19,13 +19,14 @@ def row(i, task="pick", operator="op-0", seconds=60.0, subtasks=()):
 
 def test_migrations_apply_once(tmp_path):
     c = Catalog(tmp_path / "catalog.duckdb")
-    assert c.migrate() == [1, 2]
+    versions = sorted(int(f.name.split("_")[0]) for f in MIGRATIONS.glob("*.sql"))
+    assert c.migrate() == versions == list(range(1, len(versions) + 1))
     assert c.migrate() == []
-    assert c.schema_version() == 2
+    assert c.schema_version() == versions[-1]
     names = {r["table_name"] for r in c.rows("SELECT table_name FROM information_schema.tables")}
     assert {"datasets", "tasks", "task_categories", "operators", "episodes", "subtasks", "hours_by_task",
             "hours_by_category", "hours_by_operator", "annotated_hours", "runs", "checkpoints", "train_metrics",
-            "checkpoint_lineage"} <= names
+            "checkpoint_lineage", "trials", "scores", "checkpoint_scores"} <= names
     assert len(c.rows("SELECT * FROM task_categories")) == 7
 
 

@@ -1,6 +1,8 @@
 """DAgger building blocks: the passive-leader mapping through mink IK, the intervention state machine and the
 prefix handoff back to the policy."""
 
+import json
+
 import mink
 import numpy as np
 import pytest
@@ -94,3 +96,66 @@ def test_the_policy_continues_from_the_handed_back_prefix(monkeypatch):
     action = runner.act(obs)
     assert torch.allclose(seen[-1][0], torch.full((1, 14), 0.3), atol=1e-5)  # the new chunk starts from it
     assert not np.allclose(action, 0.3)  # and it is not sent again: the policy's next action follows it
+
+
+def test_the_round_mixture_is_80_10_10_within_2_percent(tmp_path):
+    from test_train import make_cache
+
+    from abc_core.dagger.mixture import round_parts, runs
+    from abc_core.data.dataset import DataConfig
+    from abc_core.data.norm import NormStats
+    from abc_core.train.loop import BatchStream, datasets
+
+    assert runs(np.array([0, 1, 1, 0, 1], bool), True) == [(1, 3), (4, 5)]
+    refs, norm = make_cache(tmp_path)
+    flags = {r.episode_id: np.arange(r.num_steps) % 7 < 2 for r in refs[1:]}  # a few steps in every 7 teleop
+    parts, weights = round_parts(refs[:1], refs[1:], flags)
+    assert weights == {"previous": 0.8, "interventions": 0.1, "rest": 0.1}
+    data, sizes, w = datasets(parts, NormStats.load(norm), DataConfig(image_size=32), weights)
+    stream = iter(BatchStream(sizes, w, 100, 0, seed=3, rank=0, world=1))
+    picks = np.concatenate([next(stream) for _ in range(100)])  # 10,000 samples
+    bounds = np.cumsum([0, *sizes])
+    names = sorted({p.dataset for p in parts})  # datasets() orders the parts by name
+    shares = {n: np.mean((picks >= bounds[i]) & (picks < bounds[i + 1])) for i, n in enumerate(names)}
+    assert all(abs(shares[n] - weights[n]) < 0.02 for n in names), shares
+    teleop = [p for p in parts if p.dataset == "interventions"]
+    assert all(flags[p.episode_id][p.start:p.stop].all() for p in teleop)  # windows cover exactly the flagged steps
+    assert sum(p.steps for p in parts if p.dataset != "previous") == sum(len(f) for f in flags.values())
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_one_tiny_round_updates_the_catalog_and_trains_a_child(workspace, tmp_path):
+    from dataclasses import replace
+
+    from test_train import job
+
+    from abc_core.data.dataset import EpisodeRef
+    from abc_core.formats import synthetic
+    from abc_core.train import train
+    from catalog import Catalog
+    from flows.dagger_round import dagger_round
+    from flows.prepare_data import prepare_data
+
+    synthetic.write_dataset(tmp_path / "demo", episodes=3, seconds=1.0, size=(64, 48))
+    prepare_data([str(tmp_path / "demo")], "recorder", "demo", val_fraction=0.0, image_size=64)
+    catalog = Catalog(workspace.catalog_path)
+    refs = [EpisodeRef(**r) for r in catalog.select_episodes(datasets=["demo"])]
+    base = job(tmp_path, (refs, workspace.norm_stats_path("demo")), "base", steps=2, eval_every=2, checkpoint_every=2)
+    train(replace(base, catalog=str(workspace.catalog_path), val_episodes=refs[:1]), progress=False)
+
+    row = dagger_round("base/step_0000002", episodes=2, steps=2, batch_size=4, warmup_steps=1, eval_trials=1,
+                       eval_seconds=1.0, stall_s=1.0, image_size=64)
+    assert row["round"] == 1 and row["parent_checkpoint"] == "base/step_0000002"
+    assert row["episodes"] == 2 and 0 < row["intervention_ratio"] <= 1
+    child = catalog.checkpoint(row["new_checkpoint"])
+    assert child["parent"] == "base/step_0000002" and child["path"]
+    stored = catalog.rows("SELECT * FROM dagger_rounds")[0]
+    assert stored["new_checkpoint"] == row["new_checkpoint"] and stored["sim_before"] is not None
+    assert stored["sim_after"] is not None
+    episodes = catalog.rows("SELECT status FROM episodes WHERE dataset = ?", [row["dataset"]])
+    assert [e["status"] for e in episodes] == ["indexed", "indexed"]
+    assert json.loads(stored["mixture"]) == {"previous": 0.8, "interventions": 0.1, "rest": 0.1}
+    again = dagger_round("base/step_0000002", episodes=2, steps=2, batch_size=4, warmup_steps=1, eval_trials=1,
+                         eval_seconds=1.0, stall_s=1.0, image_size=64)
+    assert again["round_id"] == row["round_id"]  # a rerun resumes the same round
+    assert catalog.rows("SELECT count(*) AS n FROM dagger_rounds")[0]["n"] == 1

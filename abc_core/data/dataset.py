@@ -32,6 +32,12 @@ class EpisodeRef:
     prompt: str = ""
     operator_id: str | None = None
     subtasks: tuple[tuple[int, int, str], ...] = ()
+    start: int = 0  #: a window of the episode's steps [start, stop) to sample from (DAgger's segments)
+    stop: int | None = None
+
+    @property
+    def steps(self) -> int:
+        return (self.num_steps if self.stop is None else self.stop) - self.start
 
     def subtask_at(self, step: int) -> str:
         return next((label for start, end, label in self.subtasks if start <= step < end), "")
@@ -58,7 +64,7 @@ class ChunkDataset(Dataset):
     def __post_init__(self):
         if not self.episodes:
             raise ValueError("no episodes selected")
-        self._starts = np.concatenate([[0], np.cumsum([e.num_steps for e in self.episodes])]).tolist()
+        self._starts = np.concatenate([[0], np.cumsum([e.steps for e in self.episodes])]).tolist()
         self._arrays: OrderedDict[str, np.ndarray] = OrderedDict()
 
     def __len__(self) -> int:
@@ -68,7 +74,7 @@ class ChunkDataset(Dataset):
         if not 0 <= index < len(self):
             raise IndexError(f"sample {index} outside [0, {len(self)})")
         e = bisect.bisect_right(self._starts, index) - 1
-        return self.episodes[e], index - self._starts[e]
+        return self.episodes[e], self.episodes[e].start + index - self._starts[e]
 
     def _states_actions(self, ep: EpisodeRef) -> np.ndarray:
         sa = self._arrays.get(ep.cache_uri)

@@ -1,0 +1,34 @@
+"""DAgger's 80:10:10 mixture: the data the policy was trained on, this round's intervention segments, and the
+rest of this round's steps, as episode windows the training mixture samples by weight."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from abc_core.data.dataset import EpisodeRef
+
+WEIGHTS = {"previous": 0.8, "interventions": 0.1, "rest": 0.1}
+
+
+def runs(flags: np.ndarray, value: bool) -> list[tuple[int, int]]:
+    """[start, stop) of each run of `value` in a boolean array."""
+    padded = np.r_[False, np.asarray(flags, bool) == value, False]
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
+
+
+def round_parts(previous: list[EpisodeRef], round_refs: list[EpisodeRef], flags: dict[str, np.ndarray]
+                ) -> tuple[list[EpisodeRef], dict[str, float]]:
+    """The three parts as one list of windows (their `dataset` names the part) and the weights of the parts
+    that have any steps (renormalized when one is empty, e.g. a round without interventions)."""
+    parts = [replace(r, dataset="previous") for r in previous]
+    for ref in round_refs:
+        episode_flags = flags[ref.episode_id]
+        for part, value in (("interventions", True), ("rest", False)):
+            parts += [replace(ref, dataset=part, start=a, stop=b) for a, b in runs(episode_flags, value)]
+    present = {p.dataset for p in parts}
+    weights = {k: v for k, v in WEIGHTS.items() if k in present}
+    total = sum(weights.values())
+    return parts, {k: v / total for k, v in weights.items()}

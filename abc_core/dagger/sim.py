@@ -1,0 +1,149 @@
+"""A DAgger rollout in simulation, unattended: the policy runs; the scripted expert watches and takes over through a
+simulated passive leader arm whose poses go through the same delta + IK mapping a human's would; the whole
+rollout is recorded, policy and intervention segments alike, with a per-step intervention flag.
+
+When the expert takes over (`TeleopTrigger`):
+- progress stalls: the rubric score has not risen for `stall_s` seconds of policy control, or
+- the policy leaves the expert's path: a commanded tool point outside the region the expert's own motions stay
+  in (`PATH_BOX`, the table area from just above its surface to 0.45 m) for `stray_s` seconds.
+It hands back at the first phase change after it raised the score (it fixed what was stuck), or when its
+demonstration ends; the last executed intervention actions become the policy's RTC prefix."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import mink
+import numpy as np
+
+from abc_core import layout
+from abc_core.dagger.intervention import InterventionStateMachine, Mode
+from abc_core.dagger.leader import LeaderMapping
+from abc_core.eval.runner import ChunkingPolicy
+from abc_core.formats.recorder import EpisodeRecorder
+from abc_core.sim.demos import segments
+from abc_core.sim.env import SimEnv
+from abc_core.sim.experts import STYLES, Driver, expert_for, style
+from abc_core.sim.ik import BimanualIK
+from abc_core.sim.station import CENTRE_Y, SIDES
+
+PATH_BOX = ((0.05, 0.70), (CENTRE_Y - 0.55, CENTRE_Y + 0.55), (-0.005, 0.45))  # x, y, z bounds of the tool points
+
+
+@dataclass(frozen=True)
+class TeleopTrigger:
+    stall_s: float = 6.0
+    stray_s: float = 0.5
+
+
+class SimulatedLeader:
+    """The leader arms as a human moves them: grabbed in the follower's pose (the operator matches it by eye
+    first, so every later motion stays in reach), then moved by the tool motion the human wants the follower
+    to make (the expert's commands), solved through the leader's own IK."""
+
+    def __init__(self, ik: BimanualIK):
+        self.ik = ik
+
+    def grab(self, follower14: np.ndarray) -> np.ndarray:
+        self._joints = np.asarray(follower14, float).copy()
+        self._leader0 = {s: self.ik.tcp_pose(self._joints, s) for s in SIDES}
+        self._follower0 = {s: self.ik.tcp_pose(follower14, s) for s in SIDES}
+        return self._joints.copy()
+
+    def move(self, wanted14: np.ndarray) -> np.ndarray:
+        targets = {}
+        for s in SIDES:
+            want, f0, l0 = self.ik.tcp_pose(wanted14, s), self._follower0[s], self._leader0[s]
+            rotation = want.rotation() @ f0.rotation().inverse() @ l0.rotation()
+            targets[s] = mink.SE3.from_rotation_and_translation(
+                rotation, l0.translation() + want.translation() - f0.translation())
+        self._joints = self.ik.solve(self._joints, targets)
+        self._joints[list(layout.GRIPPER_INDICES)] = wanted14[list(layout.GRIPPER_INDICES)]
+        return self._joints.copy()
+
+
+@dataclass
+class RolloutStats:
+    folder: Path
+    steps: int
+    intervention_steps: int
+    interventions: int
+    score: int
+    max_score: int
+    strict_success: bool
+    transitions: list = field(default_factory=list)
+    recording_s: float = 0.0  #: encoding and writing the episode (the rest of the rollout is sim and policy)
+
+
+def off_path(ik: BimanualIK, action14: np.ndarray) -> bool:
+    for side in SIDES:
+        p = ik.tcp_pose(action14, side).translation()
+        if any(not lo <= v <= hi for v, (lo, hi) in zip(p, PATH_BOX, strict=True)):
+            return True
+    return False
+
+
+def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, episode_id: str,
+                   expert_style: str = "careful", trigger: TeleopTrigger = TeleopTrigger()) -> RolloutStats:
+    """Run one episode under the policy with the expert watching, and record all of it to `out`."""
+    obs = env.reset(seed)
+    runner.reset()
+    ik = BimanualIK(env.station.model)
+    machine = InterventionStateMachine(prefix=runner.prefix)
+    mapping, leader = LeaderMapping(ik), SimulatedLeader(ik)
+    rng = np.random.default_rng(seed)
+    expert = None
+    labels: list[str] = []
+    best, last_gain, strayed, scored_at_takeover, raised = 0, 0, 0, 0, False
+    info, label, recording = None, "", 0.0
+    limit = round(env.task.time_limit_s * layout.FPS)
+    with EpisodeRecorder(out, episode_id, env.task.name) as recorder:
+        for step in range(limit):
+            if machine.mode is Mode.POLICY:
+                action = runner.act(obs)
+                strayed = strayed + 1 if off_path(ik, action) else 0
+                stalled = step - last_gain > trigger.stall_s * layout.FPS
+                if stalled or strayed > trigger.stray_s * layout.FPS:
+                    machine.press()
+                    driver = Driver(env.station, style(expert_style), rng, start=obs["state"])
+                    expert = expert_for(env.task.name)(env.task, driver)
+                    mapping.start(leader.grab(obs["state"]), obs["state"])
+                    scored_at_takeover, raised, strayed = best, False, 0
+            if machine.mode is Mode.TELEOP:
+                planned = next(expert, None)
+                previous = label
+                if planned is not None:
+                    wanted, label = planned
+                    action = mapping.step(leader.move(wanted))
+                if planned is None or (raised and label != previous):
+                    mapping.stop()
+                    runner.handoff(machine.press().prefix)
+                    last_gain, label = step, ""
+                    action = runner.act(obs)
+            teleop = machine.executed(action)
+            t0 = time.perf_counter()
+            recorder.add(obs["images"], obs["state"], action, teleop)
+            recording += time.perf_counter() - t0
+            labels.append(label if teleop else "")
+            obs, info = env.step(action)
+            if info.rubric.score > best:
+                best, last_gain = info.rubric.score, step
+                raised = raised or (teleop and best > scored_at_takeover)
+            if info.done:
+                break
+        t0 = time.perf_counter()
+        spans = [s for s in segments(labels) if s.label]
+        flags = np.array(recorder.interventions)
+        folder = recorder.finish(
+            prompt=env.task.prompt, operator_id=STYLES[expert_style].operator_id, collected_at=datetime.now(UTC),
+            subtasks=spans, with_interventions=True,
+            extra={"dagger": {"seed": seed, "score": info.rubric.score, "max_score": info.rubric.max_score,
+                              "intervention_steps": int(flags.sum())}})
+    recording += time.perf_counter() - t0
+    return RolloutStats(folder, len(flags), int(flags.sum()), sum(t.to is Mode.TELEOP for t in machine.transitions),
+                        info.rubric.score, info.rubric.max_score, info.rubric.strict_success, machine.transitions,
+                        recording)
+
