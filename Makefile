@@ -32,3 +32,4 @@ bench: $(BIN)/.installed system
 	$(BIN)/python -m bench.sim
 	$(BIN)/python -m bench.train
 	$(BIN)/python -m bench.eval
+	$(BIN)/python -m bench.dagger

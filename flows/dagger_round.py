@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from pathlib import Path
 
 from prefect import flow, get_run_logger
@@ -60,16 +61,20 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
     runner = {"prefix": prefix, "horizon": horizon, "expert": expert, "stall_s": stall_s, "stray_s": stray_s,
               "max_seconds": eval_seconds}
 
+    clock = {"start": time.perf_counter()}
     before = evaluate({checkpoint: parent["path"]}, [task], eval_trials, 0, 1, runner, workers)
+    clock["evaluation"] = time.perf_counter()
     out = ws.data_dir / "dagger" / round_id
     rollouts = dagger_rollouts.with_options(task_runner=task_runner("processes", workers))(
         parent["path"], task, list(range(seed, seed + episodes)), str(out), round_id, image_size, runner)
+    clock["rollout"] = time.perf_counter()
     total, teleop = sum(r["steps"] for r in rollouts), sum(r["intervention_steps"] for r in rollouts)
     logger.info("round %d: %d rollouts, %d steps, %.0f%% under intervention", number, len(rollouts), total,
                 100 * teleop / max(1, total))
     prepare_data([str(out)], "recorder", dataset, category="pick-and-place", val_fraction=0.0,
                  image_size=image_size)
     parts = mixture_parts(str(ws.catalog_path), dataset, previous_where, previous_datasets)
+    clock["data pipeline"] = time.perf_counter()
 
     parent_ckpt = load_checkpoint(parent["path"])
     config = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=warmup_steps,
@@ -88,7 +93,9 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
     summary = train_policy(job.to_json())
     publish_run(str(ws.catalog_path), round_id, str(run_dir))
     new = summary["last"]
+    clock["training"] = time.perf_counter()
     after = evaluate({new: catalog.checkpoint(new)["path"]}, [task], eval_trials, 0, 1, runner, workers)
+    clock["evaluation after"] = time.perf_counter()
 
     def progress(result):
         rows = [r for r in result["scores"] if r["task"] == task and r["mode"] == "sim"]
@@ -99,4 +106,9 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
            "intervention_steps": teleop, "intervention_ratio": teleop / max(1, total),
            "mixture": json.dumps(parts["weights"]), "sim_before": progress(before), "sim_after": progress(after)}
     catalog.record_round(row)
-    return row
+    marks = list(clock.items())
+    timings = {name: t - marks[i - 1][1] for i, (name, t) in enumerate(marks) if i}
+    timings["evaluation"] += timings.pop("evaluation after")
+    timings["recording (within rollout, summed over workers)"] = sum(r.get("recording_s", 0) for r in rollouts)
+    logger.info("round %d took %s", number, {k: round(v, 1) for k, v in timings.items()})
+    return row | {"timings": timings}
