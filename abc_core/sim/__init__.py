@@ -1,7 +1,16 @@
 """ABC-Sim: the bimanual YAM station in MuJoCo, its tasks and their rubrics."""
 
+import ctypes.util
 import os
 
-# Offscreen rendering on the CPU; MuJoCo reads this when it is first imported, so it is set before any sim module
-# imports mujoco. (osmesa is the fallback where EGL is missing: MUJOCO_GL=osmesa.)
-os.environ.setdefault("MUJOCO_GL", "egl")
+
+def offscreen_backend() -> str:
+    """EGL where its library is installed, else OSMesa (both render on the CPU without a display)."""
+    if ctypes.util.find_library("EGL") or not ctypes.util.find_library("OSMesa"):
+        return "egl"
+    return "osmesa"
+
+
+# MuJoCo reads MUJOCO_GL when it is first imported, so it is chosen before any sim module imports mujoco;
+# a value already set (e.g. MUJOCO_GL=osmesa) wins.
+os.environ.setdefault("MUJOCO_GL", offscreen_backend())
