@@ -35,6 +35,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as home:
         os.environ["ABC_HOME"] = home
         os.environ["PREFECT_HOME"] = str(Path(home) / "prefect")
+        os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
+        os.environ["DO_NOT_TRACK"] = "1"
         from abc_core.sim.demos import generate
         from flows.dagger_round import dagger_round
         from flows.prepare_data import prepare_data

@@ -19,18 +19,9 @@ from abc_core.train import TrainConfig, TrainJob, load_checkpoint
 from abc_core.workspace import Workspace
 from catalog import Catalog
 from flows.prepare_data import prepare_data
-from flows.runners import task_runner
 from flows.sim_eval import evaluate
-from tasks.dagger import mixture_parts, rollout
+from tasks.dagger import mixture_parts, rollouts
 from tasks.train import publish_run, train_policy
-
-
-@flow(name="dagger-rollouts")
-def dagger_rollouts(checkpoint_path: str, task: str, seeds: list[int], out: str, prefix_id: str, image_size: int,
-                    runner: dict) -> list[dict]:
-    futures = [rollout.submit(checkpoint_path, task, s, out, f"{prefix_id}-seed{s:05d}", image_size, runner)
-               for s in seeds]
-    return [f.result() for f in futures]
 
 
 @flow(name="dagger-round")
@@ -65,11 +56,11 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
     before = evaluate({checkpoint: parent["path"]}, [task], eval_trials, 0, 1, runner, workers)
     clock["evaluation"] = time.perf_counter()
     out = ws.data_dir / "dagger" / round_id
-    rollouts = dagger_rollouts.with_options(task_runner=task_runner("processes", workers))(
-        parent["path"], task, list(range(seed, seed + episodes)), str(out), round_id, image_size, runner)
+    recorded = rollouts(parent["path"], task, list(range(seed, seed + episodes)), str(out), round_id, image_size,
+                        runner, workers)
     clock["rollout"] = time.perf_counter()
-    total, teleop = sum(r["steps"] for r in rollouts), sum(r["intervention_steps"] for r in rollouts)
-    logger.info("round %d: %d rollouts, %d steps, %.0f%% under intervention", number, len(rollouts), total,
+    total, teleop = sum(r["steps"] for r in recorded), sum(r["intervention_steps"] for r in recorded)
+    logger.info("round %d: %d rollouts, %d steps, %.0f%% under intervention", number, len(recorded), total,
                 100 * teleop / max(1, total))
     prepare_data([str(out)], "recorder", dataset, category="pick-and-place", val_fraction=0.0,
                  image_size=image_size)
@@ -102,13 +93,13 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
         return rows[0]["progress"] if rows else None
 
     row = {"round_id": round_id, "round": number, "task": task, "parent_checkpoint": checkpoint,
-           "new_checkpoint": new, "dataset": dataset, "episodes": len(rollouts), "steps": total,
+           "new_checkpoint": new, "dataset": dataset, "episodes": len(recorded), "steps": total,
            "intervention_steps": teleop, "intervention_ratio": teleop / max(1, total),
            "mixture": json.dumps(parts["weights"]), "sim_before": progress(before), "sim_after": progress(after)}
     catalog.record_round(row)
     marks = list(clock.items())
     timings = {name: t - marks[i - 1][1] for i, (name, t) in enumerate(marks) if i}
     timings["evaluation"] += timings.pop("evaluation after")
-    timings["recording (within rollout, summed over workers)"] = sum(r.get("recording_s", 0) for r in rollouts)
+    timings["recording (within rollout, summed over workers)"] = sum(r.get("recording_s", 0) for r in recorded)
     logger.info("round %d took %s", number, {k: round(v, 1) for k, v in timings.items()})
     return row | {"timings": timings}

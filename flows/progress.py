@@ -19,3 +19,25 @@ def track(futures: Sequence[PrefectFuture], description: str) -> Iterator[object
             yield future.result()
             bar.update()
             update_progress_artifact(artifact, progress=100.0 * done / len(futures))
+
+
+def in_processes(function, jobs: Sequence[tuple], workers: int, description: str) -> list:
+    """`function(*job)` for every job in `workers` fresh processes (forkserver: nothing inherited from a parent
+    holding GL contexts or Prefect clients), results in job order, with a tqdm bar and a progress artifact."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import as_completed as done_in_order
+
+    if not jobs:
+        return []
+    artifact = create_progress_artifact(progress=0.0, description=description)
+    results: list = [None] * len(jobs)
+    context = multiprocessing.get_context("forkserver")
+    with ProcessPoolExecutor(max_workers=max(1, min(workers, len(jobs))), mp_context=context) as pool, \
+            tqdm(total=len(jobs), desc=description) as bar:
+        futures = {pool.submit(function, *job): i for i, job in enumerate(jobs)}
+        for finished, future in enumerate(done_in_order(futures), start=1):
+            results[futures[future]] = future.result()
+            bar.update()
+            update_progress_artifact(artifact, progress=100.0 * finished / len(jobs))
+    return results

@@ -9,9 +9,7 @@ from prefect import flow, get_run_logger
 
 from abc_core.workspace import Workspace
 from catalog import Catalog
-from flows.progress import track
-from flows.runners import task_runner
-from tasks.evaluate import publish_scores, sim_trial
+from tasks.evaluate import publish_scores, sim_trials
 
 
 def resolve(catalog: Catalog, checkpoints: list[str] | None) -> dict[str, str]:
@@ -41,16 +39,9 @@ def evaluate(checkpoints: dict[str, str], tasks: list[str], trials: int, seed: i
                     todo.append((checkpoint_id, path, task_spec, s, video))
     logger.info("%d sim trials to run (%d checkpoints × %d tasks × %d seeds, the rest already scored)",
                 len(todo), len(checkpoints), len(tasks), trials)
-    runs = sim_eval_trials.with_options(task_runner=task_runner("processes", workers))
-    results = runs(str(ws.catalog_path), todo, runner) if todo else []
+    results = sim_trials(str(ws.catalog_path), todo, runner, workers) if todo else []
     scores = publish_scores(str(ws.catalog_path), list(checkpoints))
     return {"trials_run": len(results), "scores": scores, "results": results}
-
-
-@flow(name="sim-eval-trials")
-def sim_eval_trials(catalog_path: str, todo: list[tuple], runner: dict) -> list[dict]:
-    futures = [sim_trial.submit(catalog_path, c, p, t, s, v, runner) for c, p, t, s, v in todo]
-    return list(track(futures, "sim-eval"))
 
 
 @flow(name="sim-eval")

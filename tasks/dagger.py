@@ -17,11 +17,12 @@ from abc_core.formats.source import source_path
 from abc_core.sim.env import make_env
 from abc_core.train.checkpoint import load_checkpoint
 from catalog import Catalog
+from flows.progress import in_processes
 
 
-@task(name="dagger-rollout", cache_policy=NONE, retries=1)
 def rollout(checkpoint_path: str, task_spec: str, seed: int, out: str, episode_id: str, image_size: int,
             runner: dict) -> dict:
+    """One recorded rollout (runs in a worker process of `rollouts`)."""
     folder = Path(out) / parse_task(task_spec)[0] / f"episode_{episode_id}"
     if (folder / "episode.json").is_file():  # recorded by an earlier run of this round
         flags = np.load(folder / "interventions.npy")
@@ -38,6 +39,13 @@ def rollout(checkpoint_path: str, task_spec: str, seed: int, out: str, episode_i
         env.close()
     return {"episode_id": episode_id, "steps": stats.steps, "intervention_steps": stats.intervention_steps,
             "score": stats.score, "interventions": stats.interventions, "recording_s": stats.recording_s}
+
+
+@task(name="dagger-rollouts", cache_policy=NONE)
+def rollouts(checkpoint_path: str, task_spec: str, seeds: list[int], out: str, round_id: str, image_size: int,
+             runner: dict, workers: int) -> list[dict]:
+    jobs = [(checkpoint_path, task_spec, s, out, f"{round_id}-seed{s:05d}", image_size, runner) for s in seeds]
+    return in_processes(rollout, jobs, workers, "DAgger rollouts")
 
 
 @task(name="dagger-mixture", cache_policy=NONE)

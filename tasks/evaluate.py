@@ -6,21 +6,22 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from prefect import task
+from prefect import get_run_logger, task
 from prefect.artifacts import create_table_artifact
 from prefect.cache_policies import NONE
 
 from abc_core.eval.sim import checkpoint_policy, parse_task, rubric_template, run_trial
 from catalog import Catalog
+from flows.progress import in_processes
 
 
 def sim_trial_id(checkpoint_id: str, task: str, seed: int) -> str:
     return f"sim/{checkpoint_id}/{task}/{seed}"
 
 
-@task(name="sim-trial", cache_policy=NONE, retries=1)
 def sim_trial(catalog_path: str, checkpoint_id: str, checkpoint_path: str, task_spec: str, seed: int,
               video: str | None, runner: dict) -> dict:
+    """One trial, recorded in the catalog (runs in a worker process of `sim_trials`)."""
     name, options = parse_task(task_spec)
     make_policy = checkpoint_policy(checkpoint_path, prefix=runner["prefix"], horizon=runner["horizon"],
                                     operator=runner.get("operator", ""), seed=seed)
@@ -38,6 +39,16 @@ def sim_trial(catalog_path: str, checkpoint_id: str, checkpoint_path: str, task_
     Catalog(Path(catalog_path)).record_trial(row, result.items, rubric_template(name, **options))
     t = result.timings
     return row | {"items": result.items, "timings": {"policy": t.policy, "physics": t.physics, "render": t.render}}
+
+
+@task(name="sim-trials", cache_policy=NONE)
+def sim_trials(catalog_path: str, todo: list[tuple], runner: dict, workers: int) -> list[dict]:
+    """(checkpoint id, path, task, seed, video) jobs across `workers` processes."""
+    jobs = [(catalog_path, c, p, t, s, v, runner) for c, p, t, s, v in todo]
+    results = in_processes(sim_trial, jobs, workers, "sim-eval trials")
+    for r in results:
+        get_run_logger().info("%s: %d/%d", r["trial_id"], r["score"], r["max_score"])
+    return results
 
 
 @task(name="publish-scores", cache_policy=NONE)
