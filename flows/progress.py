@@ -33,7 +33,10 @@ def in_processes(function, jobs: Sequence[tuple], workers: int, description: str
     artifact = create_progress_artifact(progress=0.0, description=description)
     results: list = [None] * len(jobs)
     context = multiprocessing.get_context("forkserver")
-    with ProcessPoolExecutor(max_workers=max(1, min(workers, len(jobs))), mp_context=context) as pool, \
+    workers = max(1, min(workers, len(jobs)))
+    threads = max(1, multiprocessing.cpu_count() // workers)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_share_cores,
+                             initargs=(threads,)) as pool, \
             tqdm(total=len(jobs), desc=description) as bar:
         futures = {pool.submit(function, *job): i for i, job in enumerate(jobs)}
         for finished, future in enumerate(done_in_order(futures), start=1):
@@ -41,3 +44,11 @@ def in_processes(function, jobs: Sequence[tuple], workers: int, description: str
             bar.update()
             update_progress_artifact(artifact, progress=100.0 * finished / len(jobs))
     return results
+
+
+def _share_cores(threads: int) -> None:
+    """Each worker's torch uses its share of the cores: oversubscribed OpenMP threads spin against each other
+    and against the renderer (a tiny policy's step went from milliseconds to seconds)."""
+    import torch
+
+    torch.set_num_threads(threads)
