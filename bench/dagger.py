@@ -30,7 +30,7 @@ def main() -> None:
     parser.add_argument("--eval-trials", type=int, default=2)
     parser.add_argument("--eval-seconds", type=float, default=20.0)
     args = parser.parse_args()
-    console = Console()
+    console = Console(width=200)
     load_start = machine_load()
     with tempfile.TemporaryDirectory() as home:
         os.environ["ABC_HOME"] = home
