@@ -7,15 +7,12 @@ import mink
 import numpy as np
 import pytest
 import torch
+from test_sim_ik import STARTS
 
 from abc_core.dagger.intervention import InterventionStateMachine, Mode
 from abc_core.dagger.leader import LeaderMapping
 from abc_core.sim.ik import BimanualIK
 from abc_core.sim.station import Station
-
-STARTS = [np.r_[0.0, 0.6, 0.6, 0.0, 0.0, 0.0, 1.0, 0.0, 0.6, 0.6, 0.0, 0.0, 0.0, 1.0],
-          np.r_[0.3, 0.9, 0.8, -0.2, 0.2, 0.1, 0.5, -0.2, 0.7, 0.5, 0.3, -0.1, 0.0, 0.0],
-          np.r_[-0.4, 0.5, 1.0, 0.2, -0.3, 0.0, 1.0, 0.4, 1.0, 1.1, -0.2, 0.2, 0.3, 1.0]]
 
 
 @pytest.fixture(scope="module")
