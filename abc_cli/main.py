@@ -284,6 +284,15 @@ def dagger(checkpoint: str | None = typer.Argument(None, help="where to start (d
 
 
 @app.command()
+def serve(port: int = typer.Option(4200, "--port", help="the Prefect server's port on 127.0.0.1")) -> None:
+    """A local Prefect server serving every deployment in prefect.yaml; Ctrl-C stops it."""
+    from abc_cli.serve import run
+
+    ws = Workspace.from_env().create()
+    raise typer.Exit(run(port, ws.prefect_home))
+
+
+@app.command()
 def demo(episodes: int = typer.Option(6, help="synthetic episodes to generate"),
          seconds: float = typer.Option(8.0, help="mean episode length")) -> None:
     """Generate a small dataset, prepare it (ingest → re-encode → index), and summarise the catalog."""
