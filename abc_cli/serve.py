@@ -58,7 +58,9 @@ def run(port: int, home: Path) -> int:
     try:
         wait_healthy(url, server)
         print(f"Prefect server: {url.removesuffix('/api')} (UI and API); home {home}", flush=True)
-        served = subprocess.Popen([sys.executable, "-m", "abc_cli.serve"], env=env, cwd=ROOT, start_new_session=True)
+        # the port in the command line only names the process (ps, pkill) after the server it serves to
+        served = subprocess.Popen([sys.executable, "-m", "abc_cli.serve", "--port", str(port)], env=env, cwd=ROOT,
+                                  start_new_session=True)
         while server.poll() is None and served.poll() is None:
             time.sleep(0.5)
         return served.returncode or server.returncode or 0
@@ -66,16 +68,21 @@ def run(port: int, home: Path) -> int:
         print("stopping", flush=True)
         return 0
     finally:
-        for p in (served, server):
-            if p is not None and p.poll() is None:
-                os.killpg(p.pid, signal.SIGINT)
-        for p in (served, server):
-            if p is not None:
-                try:
-                    p.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    os.killpg(p.pid, signal.SIGKILL)
+        stop([p for p in (served, server) if p is not None])
 
+
+def stop(processes: list[subprocess.Popen], grace_s: float = 20.0) -> None:
+    """SIGTERM to every process group at once, then SIGKILL what is still there after `grace_s`."""
+    alive = [p for p in processes if p.poll() is None]
+    for p in alive:
+        os.killpg(p.pid, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for p in alive:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
 
 if __name__ == "__main__":  # the deployment-serving process `run` starts
     from prefect import serve

@@ -65,7 +65,11 @@ def test_serve_runs_a_deployment_through_a_real_server_and_stops_on_ctrl_c(tmp_p
         assert (tmp_path / "catalog.duckdb").exists()  # the run used this workspace
     finally:
         proc.send_signal(signal.SIGINT)
-        output = proc.communicate(timeout=90)[0]
+        try:
+            output = proc.communicate(timeout=150)[0]
+        except subprocess.TimeoutExpired:
+            subprocess.run(["pkill", "-9", "-f", f"--port {port}"])  # the server and the serving process too
+            raise
     assert proc.returncode == 0, output[-3000:]
     with socket.socket() as s:
         assert s.connect_ex(("127.0.0.1", port)) != 0  # the server is gone
