@@ -47,7 +47,9 @@ def wait_healthy(url: str, process: subprocess.Popen, timeout_s: float = 120) ->
 
 
 def run(port: int, home: Path) -> int:
-    """Start the server, then the deployment server; block until Ctrl-C (or either exits); stop both."""
+    """Start the server, then the deployment server; block until Ctrl-C or SIGTERM (or either exits); stop both."""
+    for sig in (signal.SIGINT, signal.SIGTERM):  # also when started with SIGINT ignored (a background job)
+        signal.signal(sig, _interrupt)
     url = f"http://127.0.0.1:{port}/api"
     env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
            "DO_NOT_TRACK": "1", "PREFECT_API_URL": url, "ABC_PROJECT_DIR": str(ROOT)}
@@ -69,6 +71,10 @@ def run(port: int, home: Path) -> int:
         return 0
     finally:
         stop([p for p in (served, server) if p is not None])
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def stop(processes: list[subprocess.Popen], grace_s: float = 20.0) -> None:
