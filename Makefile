@@ -16,8 +16,9 @@ demo: $(BIN)/.installed
 	$(BIN)/abc demo
 
 # Debian packages the tests and benchmarks use: ffmpeg (torchcodec links its libraries; the re-encode benchmark
-# runs its command line) and Mesa's EGL for MuJoCo's offscreen rendering on the CPU.
-DEBS := ffmpeg libegl1 libegl-mesa0 libgl1-mesa-dri
+# runs its command line), Mesa's EGL for MuJoCo's offscreen rendering on the CPU, and chromium, the headless
+# browser the report test looks at the page with.
+DEBS := ffmpeg libegl1 libegl-mesa0 libgl1-mesa-dri chromium
 system:
 	missing=$$(for p in $(DEBS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
 	[ -z "$$missing" ] || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing)

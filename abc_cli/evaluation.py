@@ -1,4 +1,4 @@
-"""`abc sim-eval`, `abc real-eval queue | next | score | list` and `abc report eval`."""
+"""`abc sim-eval`, `abc real-eval queue | next | score | list`, `abc report` and `abc report eval`."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from abc_core.workspace import Workspace
 
 real_eval = typer.Typer(help="Real-robot trials: queue them, take the next, enter its rubric, list them.",
                         no_args_is_help=True, add_completion=False)
-report = typer.Typer(help="Reports over the catalog.", no_args_is_help=True, add_completion=False)
+report = typer.Typer(help="Reports over the catalog.", invoke_without_command=True, add_completion=False)
 console = Console()
 
 
@@ -113,6 +113,19 @@ def list_trials(status: str | None = typer.Option(None, "--status", help="queued
     rows = _catalog().rows(f"SELECT trial_id, status, score, max_score, operator, scored_at FROM trials "
                            f"WHERE mode = 'real' {where} ORDER BY queued_at, trial_id", params)
     _table(rows, "real trials")
+
+
+@report.callback()
+def report_page(ctx: typer.Context,
+                out: Path | None = typer.Option(None, "--out", help="default: $ABC_HOME/report")) -> None:
+    """The workspace report: one HTML page with PNGs (hours of data, loss curves, scores, sim↔real, DAgger)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from abc_core.report import write_report
+
+    ws = Workspace.from_env().create()
+    page = write_report(_catalog(), out or ws.report_dir, str(ws.root))
+    console.print(f"report: {page}")
 
 
 @report.command("eval")

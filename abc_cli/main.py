@@ -20,6 +20,8 @@ from abc_core.workspace import Workspace
 # Prefect reads its settings when first imported: keep its home inside the workspace, and nothing phones home.
 os.environ.setdefault("PREFECT_HOME", str(Workspace.from_env().prefect_home))
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+# a temporary server's first start migrates its database: more than the default 20 s on a busy machine
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
 os.environ.setdefault("DO_NOT_TRACK", "1")
 
 app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False)
@@ -205,6 +207,8 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
               preset: str = typer.Option("tiny", "--preset", help="tiny, S, B, L or xL"),
               conditioning: str = typer.Option("xattn", "--conditioning", help="xattn or adaln"),
               steps: int = typer.Option(2000, "--steps"), batch_size: int = typer.Option(32, "--batch-size"),
+              cpu_budget_s: float | None = typer.Option(None, "--cpu-budget-s",
+                                                        help="stop sooner after this much CPU time"),
               lr: float = typer.Option(1e-4, "--lr"), warmup_steps: int = typer.Option(1000, "--warmup-steps"),
               accumulate: int = typer.Option(1, "--accumulate"),
               precision: str = typer.Option("auto", "--precision", help="auto, bf16 or fp32"),
@@ -233,8 +237,9 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
             _fail(f"--mixture {mixture!r}: expected name=weight,name=weight")
     from flows.pretrain import pretrain
 
-    summary = pretrain(dataset or None, where, weights, preset, conditioning, steps, batch_size, lr, warmup_steps,
-                       accumulate=accumulate, precision=precision, compile=compile, eval_every=eval_every,
+    summary = pretrain(dataset or None, where, weights, preset, conditioning, steps, cpu_budget_s=cpu_budget_s,
+                       batch_size=batch_size, lr=lr, warmup_steps=warmup_steps, accumulate=accumulate,
+                       precision=precision, compile=compile, eval_every=eval_every,
                        checkpoint_every=checkpoint_every, max_prefix=max_prefix, vision_weights=vision_weights,
                        text_weights=text_weights, workers=workers, nproc=nproc, run_name=run_name)
     console.print(summary)

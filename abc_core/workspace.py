@@ -40,6 +40,11 @@ class Workspace:
         return self.root / "evals"
 
     @property
+    def report_dir(self) -> Path:
+        """`abc report`: index.html and its PNGs."""
+        return self.root / "report"
+
+    @property
     def prefect_home(self) -> Path:
         return self.root / "prefect"
 

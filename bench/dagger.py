@@ -11,14 +11,13 @@ machine's load at start and end. Everything lives in a temporary ABC_HOME.
 from __future__ import annotations
 
 import argparse
-import os
 import tempfile
 from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
 
-from bench.machine import machine_load
+from bench.machine import machine_load, use_workspace
 
 
 def main() -> None:
@@ -33,10 +32,7 @@ def main() -> None:
     console = Console(width=200)
     load_start = machine_load()
     with tempfile.TemporaryDirectory() as home:
-        os.environ["ABC_HOME"] = home
-        os.environ["PREFECT_HOME"] = str(Path(home) / "prefect")
-        os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
-        os.environ["DO_NOT_TRACK"] = "1"
+        use_workspace(Path(home))
         from abc_core.sim.demos import generate
         from flows.dagger_round import dagger_round
         from flows.prepare_data import prepare_data

@@ -2,7 +2,7 @@
 
 A `tiny` checkpoint (freshly initialized: the speed does not depend on what it learned) runs seeded trials of
 `bottles` with one bottle through the chunking runner (prefix 1, horizon 8, ten Euler steps per chunk, cameras
-rendered at the policy's 96 px), each trial capped at `--seconds` of sim time so that every trial costs the
+rendered at the cache's 224 px and resized to the policy's 96 px, as sim-eval does), each trial capped at `--seconds` of sim time so that every trial costs the
 same. Measured in one run: trials/minute with 1 and with 2 worker processes, and where a trial's time goes
 (rendering, physics, policy inference), with the machine's load at start and end.
 """
@@ -42,7 +42,7 @@ def tiny_checkpoint(root: Path) -> Path:
 def trial(job: tuple[str, int, float]) -> dict:
     checkpoint, seed, seconds = job
     torch.set_num_threads(1)
-    result = run_trial("bottles", seed, checkpoint_policy(checkpoint, seed=seed), image_size=96,
+    result = run_trial("bottles", seed, checkpoint_policy(checkpoint, seed=seed), image_size=224,
                        task_options={"bottles": 1}, max_seconds=seconds)
     t = result.timings
     return {"steps": result.steps, "policy": t.policy, "physics": t.physics, "render": t.render}

@@ -10,6 +10,7 @@ from prefect import get_run_logger, task
 from prefect.artifacts import create_table_artifact
 from prefect.cache_policies import NONE
 
+from abc_core import layout
 from abc_core.eval.sim import checkpoint_policy, parse_task, rubric_template, run_trial
 from catalog import Catalog
 from flows.progress import in_processes
@@ -25,9 +26,9 @@ def sim_trial(catalog_path: str, checkpoint_id: str, checkpoint_path: str, task_
     name, options = parse_task(task_spec)
     make_policy = checkpoint_policy(checkpoint_path, prefix=runner["prefix"], horizon=runner["horizon"],
                                     operator=runner.get("operator", ""), seed=seed)
-    from abc_core.train.checkpoint import load_checkpoint
-
-    image_size = load_checkpoint(checkpoint_path).policy.config.vision.image_size
+    # cameras render at the training cache's size; the runner resizes them to the policy's input the way the
+    # data loader resized the cached frames (INTER_AREA), so the policy sees the same kind of image in both
+    image_size = layout.IMAGE_SIZE
     result = run_trial(name, seed, make_policy, video=Path(video) if video else None, image_size=image_size,
                        render_profile=runner.get("profile", "fast"), task_options=options,
                        max_seconds=runner.get("max_seconds"))

@@ -108,6 +108,24 @@ def test_resume_after_a_kill_is_exact(tmp_path, cache):
     assert history["step"] == 6
 
 
+def test_a_cpu_budget_stops_the_run_and_counts_across_resumes(tmp_path, cache):
+    catalog = Catalog(tmp_path / "catalog.duckdb")
+
+    def cpu_at_end(summary):
+        return catalog.rows("SELECT value FROM train_metrics WHERE run_id = 'budget' AND name = 'cpu_s' AND "
+                            "step = ?", [summary["step"]])[0]["value"]
+
+    first = train(job(tmp_path, cache, "budget", steps=10**6, cpu_budget_s=2.0, checkpoint_every=10**6,
+                      eval_every=10**6), progress=False)
+    assert 1 <= first["step"] < 10**6 and first["last"] == f"budget/step_{first['step']:07d}"
+    assert 2.0 <= cpu_at_end(first) < 2.0 + 30  # stopped at the first step past the budget
+    # a larger budget resumes from the last checkpoint and counts the CPU time already spent
+    second = train(job(tmp_path, cache, "budget", steps=10**6, cpu_budget_s=4.0, checkpoint_every=10**6,
+                       eval_every=10**6), progress=False)
+    assert second["step"] > first["step"] and 4.0 <= cpu_at_end(second)
+    assert second["step"] - first["step"] < 1.5 * first["step"] + 3  # about 2 s more, not 4 s more
+
+
 def test_a_ddp_step_on_two_gloo_ranks_equals_one_process_on_the_same_batch(tmp_path, cache):
     kw = {"steps": 1, "eval_every": 1, "checkpoint_every": 1}
     train(job(tmp_path, cache, "single", **kw), progress=False)

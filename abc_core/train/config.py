@@ -14,6 +14,7 @@ from abc_core.models.policy import PolicyConfig
 @dataclass(frozen=True)
 class TrainConfig:
     steps: int = 1000
+    cpu_budget_s: float | None = None  #: stop sooner once training used this much CPU time (all threads, resumes)
     batch_size: int = 32  #: per optimizer step, over all ranks and accumulation micro-batches
     lr: float = 1e-4
     warmup_steps: int = 1000  #: linear warmup, then constant
@@ -37,6 +38,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.batch_size < 1 or self.steps < 1 or self.accumulate < 1:
             raise ValueError("steps, batch_size and accumulate must be >= 1")
+        if self.cpu_budget_s is not None and self.cpu_budget_s <= 0:
+            raise ValueError(f"cpu_budget_s {self.cpu_budget_s}: expected a positive number of seconds")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ValueError(f"precision {self.precision!r}: expected auto, bf16 or fp32")
 

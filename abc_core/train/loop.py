@@ -12,6 +12,7 @@ import logging
 import os
 import random
 import shutil
+import time
 from collections.abc import Iterator
 from contextlib import nullcontext
 from dataclasses import replace
@@ -209,12 +210,14 @@ class Trainer:
         warmup = max(1, cfg.warmup_steps)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: min(1.0, (s + 1) / warmup))
         self.step, self.position, self.best = 0, 0, []
+        self.cpu_s = 0.0  #: CPU time training has used so far, over every resume
         self.history: list[dict] = []
         if resume is not None:
             state = torch.load(resume / "trainer.pt", map_location="cpu", weights_only=False)
             self.optimizer.load_state_dict(state["optimizer"])
             self.scheduler.load_state_dict(state["scheduler"])
             self.step, self.position, self.best = state["step"], state["position"], state["best"]
+            self.cpu_s = state.get("cpu_s", 0.0)
             self.history = [h for h in state["history"] if h["step"] <= self.step]
             rngs = state["rng"][self.rank]
             torch.set_rng_state(rngs["torch"])
@@ -260,7 +263,9 @@ class Trainer:
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"train {job.run_id}", disable=not self.progress)
         self.policy.train()
         running = []
-        while self.step < cfg.steps:
+        cpu_start, cpu_before = time.process_time(), self.cpu_s
+        last = self.step >= cfg.steps or self._over_budget()
+        while not last:
             for micro in range(cfg.accumulate):
                 batch = to_device(next(batches), self.device)
                 draws = self.draws(self.position)
@@ -276,12 +281,13 @@ class Trainer:
             self.optimizer.zero_grad(set_to_none=True)
             self.step += 1
             bar.update()
-            last = self.step == cfg.steps
+            self.cpu_s = cpu_before + time.process_time() - cpu_start
+            last = self.step == cfg.steps or self._over_budget()
             if self.step % cfg.log_every == 0 or last:
                 train_loss = self._mean_across_ranks(float(np.mean(running)))
                 running = []
                 self._log({"train_loss": train_loss, "grad_norm": float(grad_norm),
-                           "lr": self.scheduler.get_last_lr()[0]}, writer)
+                           "lr": self.scheduler.get_last_lr()[0], "cpu_s": self.cpu_s}, writer)
                 bar.set_postfix(loss=f"{train_loss:.4f}")
             if self.step % cfg.eval_every == 0 or last:
                 metrics = evaluate(self.policy, val_set, cfg, self.device) if self.main else {}
@@ -307,6 +313,15 @@ class Trainer:
         generator = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + position)
         per_rank = self.micro_batch // self.world
         return self.policy.draw(self.micro_batch, generator).rows(self.rank * per_rank, (self.rank + 1) * per_rank)
+
+    def _over_budget(self) -> bool:
+        """Whether the CPU budget is spent (rank 0's clock decides, so that every rank stops at the same step)."""
+        if self.cfg.cpu_budget_s is None:
+            return False
+        over = torch.tensor([float(self.cpu_s >= self.cfg.cpu_budget_s)], device=self.device)
+        if self.world > 1:
+            dist.broadcast(over, 0)
+        return bool(over.item())
 
     def _mean_across_ranks(self, value: float) -> float:
         if self.world == 1:
@@ -342,7 +357,7 @@ class Trainer:
         keep = ranked[: self.cfg.keep_best]
         trainer = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                    "step": self.step, "position": self.position, "best": keep, "history": self.history,
-                   "rng": states}
+                   "rng": states, "cpu_s": self.cpu_s}
         meta = {"run_id": job.run_id, "step": self.step, "parent": job.parent, "metrics": metrics,
                 "mixture": job.mixture, "kind": job.kind}
         if job.init_from:
