@@ -2,7 +2,7 @@
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test bench system
+.PHONY: demo test bench bench-learning system
 
 $(BIN)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
@@ -12,7 +12,7 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $@
 
-demo: $(BIN)/.installed
+demo: $(BIN)/.installed system
 	$(BIN)/abc demo
 
 # Debian packages the tests and benchmarks use: ffmpeg (torchcodec links its libraries; the re-encode benchmark
@@ -34,3 +34,7 @@ bench: $(BIN)/.installed system
 	$(BIN)/python -m bench.train
 	$(BIN)/python -m bench.eval
 	$(BIN)/python -m bench.dagger
+
+# does the policy learn? (about 1.5 h: demonstrations, a 60 CPU-minute training budget, 80 sim trials)
+bench-learning: $(BIN)/.installed system
+	$(BIN)/python -m bench.learning

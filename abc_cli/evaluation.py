@@ -51,7 +51,7 @@ def sim_eval(checkpoint: list[str] = typer.Option([], "--checkpoint", "-c", help
 @real_eval.command("queue")
 def queue(checkpoint: list[str] = typer.Option(..., "--checkpoint", "-c"),
           task: list[str] = typer.Option(["bottles"], "--task", "-t"), trials: int = typer.Option(10, "--trials")):
-    """Queue TRIALS real-robot trials per checkpoint and task."""
+    """Queue real-robot trials until each checkpoint has TRIALS of them per task (a rerun adds none)."""
     from abc_core.eval.sim import parse_task, rubric_template
     from abc_core.sim.tasks import make_task
 
@@ -62,7 +62,7 @@ def queue(checkpoint: list[str] = typer.Option(..., "--checkpoint", "-c"),
             items, limit = rubric_template(name, **options), make_task(name, **options).time_limit_s
             for c in checkpoint:
                 ids = catalog.queue_real_trials(c, spec, trials, items, limit)
-                console.print(f"queued {len(ids)} trials of {c} on {spec}")
+                console.print(f"queued {len(ids)} more trials of {c} on {spec} ({trials} in all)")
         except (KeyError, ValueError) as e:
             _fail(str(e).strip("'\""))
 

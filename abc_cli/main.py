@@ -298,22 +298,34 @@ def serve(port: int = typer.Option(4200, "--port", help="the Prefect server's po
 
 
 @app.command()
-def demo(episodes: int = typer.Option(6, help="synthetic episodes to generate"),
-         seconds: float = typer.Option(8.0, help="mean episode length")) -> None:
-    """Generate a small dataset, prepare it (ingest → re-encode → index), and summarise the catalog."""
-    from abc_core.formats import synthetic
+def demo(episodes: int = typer.Option(24, "--episodes", help="expert demonstrations of bottles (one bottle)"),
+         pretrain_steps: int = typer.Option(600, "--pretrain-steps"),
+         finetune_steps: int = typer.Option(100, "--finetune-steps"),
+         dagger_episodes: int = typer.Option(2, "--dagger-episodes", help="rollouts in the DAgger round"),
+         dagger_steps: int = typer.Option(60, "--dagger-steps", help="training steps of the DAgger round"),
+         trials: int = typer.Option(4, "--trials", help="sim trials per checkpoint"),
+         seconds: float = typer.Option(20.0, "--seconds", help="sim-time cap of a trial"),
+         real_trials: int = typer.Option(5, "--real-trials", help="real-robot trials queued for the first policy"),
+         workers: int = typer.Option(2, "--workers", "-j")) -> None:
+    """The whole DAG on this machine: sim demonstrations → prepare-data → pretrain → sim-eval → real-eval queue →
+    finetune → a DAgger round → sim-eval, then the report. A rerun resumes where the last one stopped."""
+    from flows.demo import demo as flow
 
     ws = Workspace.from_env().create()
-    root = ws.data_dir / "demo"
-    if not any(root.glob("*/episode_*/episode.json")):
-        console.print(f"generating {episodes} synthetic episodes under {root}")
-        synthetic.write_dataset(root, episodes=episodes, seconds=seconds)
-    from flows.prepare_data import prepare_data as flow
-
-    flow([str(root)], "recorder", "demo", category="pick-and-place")
+    result = flow(episodes, pretrain_steps, finetune_steps, dagger_episodes, dagger_steps, trials, seconds,
+                  real_trials, workers)
     status()
-    console.print(f"\nworkspace: {ws.root}\ncatalog:   {ws.catalog_path}\ncache:     {ws.dataset_cache('demo')}\n"
-                  'try:       abc sql "SELECT * FROM hours_by_category"')
+    from catalog import Catalog
+
+    catalog = Catalog(ws.catalog_path)
+    print_table(*catalog.query("SELECT checkpoint_id, task, mode, trials, round(progress, 3) AS progress, "
+                               "round(strict_success, 3) AS strict_success FROM checkpoint_scores ORDER BY ALL"),
+                title="scores")
+    print_table(*catalog.query("SELECT trial_id, status FROM trials WHERE mode = 'real' ORDER BY trial_id"),
+                title="real-robot queue (abc real-eval next)")
+    console.print(f"\nworkspace: {ws.root}\ncatalog:   {ws.catalog_path}\nreport:    {result['report']}\n"
+                  f"videos:    {result['videos']}\n"
+                  'try:       abc sql "SELECT * FROM checkpoint_lineage"   ·   abc serve   ·   abc real-eval next')
 
 
 if __name__ == "__main__":

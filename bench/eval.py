@@ -2,9 +2,10 @@
 
 A `tiny` checkpoint (freshly initialized: the speed does not depend on what it learned) runs seeded trials of
 `bottles` with one bottle through the chunking runner (prefix 1, horizon 8, ten Euler steps per chunk, cameras
-rendered at the cache's 224 px and resized to the policy's 96 px, as sim-eval does), each trial capped at `--seconds` of sim time so that every trial costs the
-same. Measured in one run: trials/minute with 1 and with 2 worker processes, and where a trial's time goes
-(rendering, physics, policy inference), with the machine's load at start and end.
+rendered at the cache's 224 px and resized to the policy's 96 px, as sim-eval does), each trial capped at
+`--seconds` of sim time so that every trial costs the same. Measured in one run: trials/minute with 1 and with
+2 worker processes, and where a trial's time goes (rendering, physics, policy inference), with the machine's
+load at start and end.
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ time budget (every thread counted); then checkpoints taken at about a quarter, h
 scripted expert and a do-nothing policy each run the same held-out seeds (never a demonstration's seed), each
 trial capped at `--seconds` of sim time (the expert needs 3.5 to 8 s). Printed: mean progress and strict success
 per policy, the share of the expert's progress reached, the training and validation losses at each checkpoint,
-and the time each stage took, with the machine's load. `--home DIR` keeps the workspace: a rerun resumes.
+the last checkpoint's scores on demonstration seeds (what it fits, beside what it generalizes to), and the time
+each stage took, with the machine's load. `--home DIR` keeps the workspace: a rerun resumes.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from rich.table import Table
 from bench.machine import machine_load, use_workspace
 
 TASK, OPTIONS = "bottles", {"bottles": 1}
+SPEC = "bottles:bottles=1"  #: how sim-eval and the catalog name this variant
 EVAL_SEED = 10_000  #: demonstrations use seeds 0..episodes-1
 
 
@@ -67,6 +69,13 @@ def budget_checkpoints(catalog, run_id: str, budget_s: float) -> list[dict]:
         if best not in chosen:
             chosen.append(best)
     return chosen
+
+
+def scores(catalog, checkpoint_id: str, seed: int, trials: int) -> dict:
+    """Mean progress and strict success of a checkpoint's sim trials on seeds seed..seed+trials-1."""
+    return catalog.rows("SELECT avg(progress) AS progress, avg(CAST(strict_success AS DOUBLE)) AS strict_success "
+                        "FROM trials WHERE checkpoint_id = ? AND task = ? AND mode = 'sim' AND status = 'scored' "
+                        "AND seed >= ? AND seed < ?", [checkpoint_id, SPEC, seed, seed + trials])[0]
 
 
 def metric(catalog, run_id: str, step: int, name: str) -> float | None:
@@ -115,8 +124,11 @@ def main() -> None:
         catalog = Catalog(Workspace.from_env().catalog_path)
         chosen = budget_checkpoints(catalog, run["run_id"], budget_s)
         t0 = time.perf_counter()
-        scores = sim_eval([c["checkpoint_id"] for c in chosen], [f"{TASK}:bottles=1"], trials=args.trials,
-                          seed=EVAL_SEED, videos=2, max_seconds=args.seconds)["scores"]
+        sim_eval([c["checkpoint_id"] for c in chosen], [SPEC], trials=args.trials, seed=EVAL_SEED, videos=2,
+                 max_seconds=args.seconds)
+        # the last checkpoint once more on demonstration seeds: what it fits against what it generalizes to
+        seen = min(args.trials, args.episodes)
+        sim_eval([chosen[-1]["checkpoint_id"]], [SPEC], trials=seen, seed=0, videos=0, max_seconds=args.seconds)
         stages["sim-eval (policy)"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         refs = references(list(range(EVAL_SEED, EVAL_SEED + args.trials)), args.seconds)
@@ -131,9 +143,8 @@ def main() -> None:
         for column in ("policy", "CPU-min", "steps", "samples seen", "train loss", "val loss",
                        "val action error", "progress", "strict success", "share of expert progress"):
             table.add_column(column)
-        by_id = {s["checkpoint_id"]: s for s in scores}
         for c in chosen:
-            s = by_id[c["checkpoint_id"]]
+            s = scores(catalog, c["checkpoint_id"], EVAL_SEED, args.trials)
             values = [metric(catalog, run["run_id"], c["step"], n)
                       for n in ("train_loss", "val_loss", "val_action_error")]
             share = s["progress"] / expert_progress if expert_progress else float("nan")
@@ -141,6 +152,10 @@ def main() -> None:
                           str(c["step"] * args.batch_size),
                           *(f"{v:.4f}" if v is not None else "-" for v in values),
                           f"{s['progress']:.0%}", f"{s['strict_success']:.0%}", f"{share:.0%}")
+        s = scores(catalog, chosen[-1]["checkpoint_id"], 0, seen)
+        table.add_row(f"{chosen[-1]['checkpoint_id']} on {seen} demonstration seeds", "", "", "", "", "", "",
+                      f"{s['progress']:.0%}", f"{s['strict_success']:.0%}",
+                      f"{s['progress'] / expert_progress:.0%}" if expert_progress else "-")
         for which, (progress, success) in refs.items():
             table.add_row(which, "", "", "", "", "", "", f"{progress:.0%}", f"{success:.0%}",
                           f"{progress / expert_progress:.0%}" if expert_progress else "-")

@@ -340,12 +340,16 @@ class Catalog:
 
     def queue_real_trials(self, checkpoint_id: str, task: str, trials: int, items: dict[str, int],
                           time_limit_s: float, config: dict | None = None) -> list[str]:
-        """`trials` more real-robot trials of a checkpoint on a task, numbered after those already queued."""
+        """Real-robot trials of a checkpoint on a task, queued until it has `trials` of them (queued or scored;
+        so a rerun adds nothing), numbered after those already there. Returns the ids added."""
         self.checkpoint(checkpoint_id)  # refuses an unknown checkpoint
         with self.writer() as con:
-            start = con.execute("SELECT coalesce(max(seed) + 1, 0) FROM trials WHERE mode = 'real' AND "
-                                "checkpoint_id = ? AND task = ?", [checkpoint_id, task]).fetchone()[0]
-            ids = [f"real/{checkpoint_id}/{task}/{n}" for n in range(start, start + trials)]
+            start, have = con.execute("SELECT coalesce(max(seed) + 1, 0), count(*) FILTER (WHERE status <> 'failed') "
+                                      "FROM trials WHERE mode = 'real' AND checkpoint_id = ? AND task = ?",
+                                      [checkpoint_id, task]).fetchone()
+            ids = [f"real/{checkpoint_id}/{task}/{n}" for n in range(start, start + max(0, trials - have))]
+            if not ids:
+                return []
             con.executemany("INSERT INTO trials (trial_id, checkpoint_id, task, mode, seed, status, max_score, "
                             "time_limit_s, config) VALUES (?, ?, ?, 'real', ?, 'queued', ?, ?, ?)",
                             [[t, checkpoint_id, task, start + i, sum(items.values()), time_limit_s,

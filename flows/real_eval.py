@@ -1,4 +1,5 @@
-"""real-eval-queue: queue N real-robot trials per (checkpoint, task) with the task's rubric and time limit.
+"""real-eval-queue: N real-robot trials per (checkpoint, task) with the task's rubric and time limit (queued
+until there are N, so a rerun queues none).
 Operators take them with `abc real-eval next | score | list`, or, with `interactive=True`, in the Prefect UI:
 the flow pauses at each trial for a form of the rubric items, validated, and records it like the CLI does."""
 

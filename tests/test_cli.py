@@ -1,4 +1,4 @@
-"""The `abc` command line: clear refusals before any work, read-only SQL with exports, and the demo."""
+"""The `abc` command line: clear refusals before any work, read-only SQL with exports."""
 
 import json
 
@@ -7,6 +7,7 @@ import pytest
 from typer.testing import CliRunner
 
 from abc_cli.main import app
+from abc_core.formats import synthetic
 
 runner = CliRunner()
 
@@ -30,10 +31,12 @@ def test_unrecognised_folder_is_refused(workspace, tmp_path):
 
 
 @pytest.mark.usefixtures("prefect_harness")
-def test_demo_then_sql(workspace, tmp_path):
-    result = runner.invoke(app, ["demo", "--episodes", "3", "--seconds", "1.5"])
+def test_prepare_data_then_sql(workspace, tmp_path):
+    synthetic.write_dataset(tmp_path / "raw", episodes=3, seconds=1.5)
+    result = runner.invoke(app, ["prepare-data", str(tmp_path / "raw"), "--format", "recorder", "--dataset", "demo"])
     assert result.exit_code == 0, result.output
-    assert "indexed" in result.output and "pick_cube" in result.output and "op-0" in result.output
+    status = runner.invoke(app, ["status"]).output
+    assert "indexed" in status and "pick_cube" in status and "op-0" in status
     assert len(list((workspace.dataset_cache("demo")).glob("*/episode_*/combined_camera-images-rgb.mp4"))) == 3
 
     query = "SELECT task, count(*) AS n, sum(num_steps) AS steps FROM episodes GROUP BY task ORDER BY task"
@@ -49,6 +52,3 @@ def test_demo_then_sql(workspace, tmp_path):
     refused = runner.invoke(app, ["sql", "DROP TABLE episodes"])
     assert refused.exit_code == 2 and "read-only" in refused.output
     assert runner.invoke(app, ["sql", "SELECT count(*) FROM episodes"]).exit_code == 0
-
-    rerun = runner.invoke(app, ["demo", "--episodes", "3", "--seconds", "1.5"])
-    assert rerun.exit_code == 0 and "generating" not in rerun.output

@@ -26,6 +26,8 @@ def test_real_eval_queue_next_score_and_refusals(workspace):
     add_checkpoint(catalog, "run/step_1")
     result = runner.invoke(app, ["real-eval", "queue", "-c", "run/step_1", "-t", "bottles:bottles=2", "--trials", "2"])
     assert result.exit_code == 0, result.output
+    again = runner.invoke(app, ["real-eval", "queue", "-c", "run/step_1", "-t", "bottles:bottles=2", "--trials", "2"])
+    assert "queued 0 more" in again.output  # a rerun queues nothing more
     assert runner.invoke(app, ["real-eval", "queue", "-c", "run/nope", "--trials", "1"]).exit_code == 2
 
     shown = runner.invoke(app, ["real-eval", "next"]).output

@@ -1,0 +1,56 @@
+"""demo: the whole DAG on a CPU in minutes. Expert demonstrations in simulation → prepare-data → pretrain (tiny)
+→ sim-eval → real-eval queue → finetune → a DAgger round → sim-eval of every checkpoint, then the workspace
+report. Every stage is idempotent, so a rerun resumes where the last one stopped."""
+
+from __future__ import annotations
+
+from prefect import flow
+from prefect.artifacts import create_markdown_artifact
+
+from abc_core.report import write_report
+from abc_core.workspace import Workspace
+from catalog import Catalog
+from flows.dagger_round import dagger_round
+from flows.finetune import finetune
+from flows.prepare_data import prepare_data
+from flows.pretrain import pretrain
+from flows.real_eval import real_eval_queue
+from flows.sim_eval import sim_eval
+from tasks.sim import demonstrations
+
+TASK = "bottles:bottles=1"
+DATASET = "sim-bottles1"
+DEMO_SEED, DAGGER_SEED = 100, 1000  #: evaluation takes seeds 0.., so no trial replays a training placement
+
+
+@flow(name="demo")
+def demo(episodes: int = 24, pretrain_steps: int = 600, finetune_steps: int = 100, dagger_episodes: int = 2,
+         dagger_steps: int = 60, trials: int = 4, seconds: float = 20.0, real_trials: int = 5,
+         workers: int = 2) -> dict:
+    """`seconds`: the sim-time cap of an evaluation trial (the expert needs 3.5 to 8 s)."""
+    ws = Workspace.from_env().create()
+    raw = ws.data_dir / "sim-demos"
+    demonstrations(TASK, episodes, str(raw), seed=DEMO_SEED, workers=workers)
+    prepare_data([str(raw)], "recorder", DATASET, category="pick-and-place", val_fraction=0.15, workers=workers)
+    base = pretrain(datasets=[DATASET], steps=pretrain_steps, batch_size=16, lr=3e-4, warmup_steps=50,
+                    eval_every=100, checkpoint_every=pretrain_steps, run_name="demo-pretrain")["last"]
+    evaluation = {"trials": trials, "seed": 0, "max_seconds": seconds, "workers": workers}
+    sim_eval([base], [TASK], **evaluation)
+    queue = real_eval_queue([base], [TASK], trials=real_trials)
+    tuned = finetune(base, datasets=[DATASET], where="operator_id = 'op-careful'", steps=finetune_steps,
+                     batch_size=16, lr=1e-4, warmup_steps=10, eval_every=finetune_steps,
+                     checkpoint_every=finetune_steps, run_name="demo-finetune")["last"]
+    round_ = dagger_round(tuned, TASK, episodes=dagger_episodes, seed=DAGGER_SEED, steps=dagger_steps,
+                          batch_size=16, eval_trials=trials, eval_seconds=seconds, previous_datasets=[DATASET],
+                          workers=workers)
+    checkpoints = [base, tuned, round_["new_checkpoint"]]
+    scores = sim_eval(checkpoints, [TASK], **evaluation)["scores"]
+    report = write_report(Catalog(ws.catalog_path), ws.report_dir, str(ws.root))
+    lines = [f"| {s['checkpoint_id']} | {s['trials']} | {s['progress']:.0%} | {s['strict_success']:.0%} |"
+             for s in scores]
+    create_markdown_artifact(key="demo", description="the demo's checkpoints and where to look", markdown="\n".join(
+        ["| checkpoint | sim trials | progress | strict success |", "|---|---|---|---|", *lines, "",
+         f"report: {report}", f"real-robot trials queued: {len(queue['queued'])} (abc real-eval next)"]))
+    return {"checkpoints": checkpoints, "scores": scores, "round": round_["round_id"],
+            "intervention_ratio": round_["intervention_ratio"], "report": str(report),
+            "videos": str(ws.evals_dir), "real_queue": queue["queued"]}
