@@ -38,13 +38,17 @@ def _table(rows: list[dict], title: str) -> None:
 
 def sim_eval(checkpoint: list[str] = typer.Option([], "--checkpoint", "-c", help="catalog ids (default: all kept)"),
              task: list[str] = typer.Option(["bottles"], "--task", "-t", help='e.g. "bottles:bottles=1", "mugs"'),
-             trials: int = typer.Option(10, "--trials", "-n"), videos: int = typer.Option(2, "--videos"),
+             trials: int = typer.Option(10, "--trials", "-n"),
+             seed: int = typer.Option(0, "--seed", help="first seed (keep clear of the demonstrations' seeds)"),
+             max_seconds: float | None = typer.Option(None, "--max-seconds", help="cap on a trial's sim time"),
+             videos: int = typer.Option(2, "--videos"),
              prefix: int = typer.Option(1, "--prefix"), horizon: int = typer.Option(8, "--horizon"),
              workers: int = typer.Option(2, "--workers", "-j")) -> None:
     """Score checkpoints in simulation (the sim-eval flow); trials already scored are not run again."""
     from flows.sim_eval import sim_eval as flow
 
-    out = flow(checkpoint or None, task, trials, videos=videos, prefix=prefix, horizon=horizon, workers=workers)
+    out = flow(checkpoint or None, task, trials, seed, videos=videos, prefix=prefix, horizon=horizon,
+               workers=workers, max_seconds=max_seconds)
     _table(out["scores"], f"sim scores ({out['trials_run']} trials run)")
 
 

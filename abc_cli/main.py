@@ -1,4 +1,5 @@
-"""`abc`: ingest, re-encode, index and query robot-learning data; `abc demo` runs the pipeline on generated data."""
+"""`abc`: ingest, re-encode, index and query robot-learning data, train, evaluate and improve policies; `abc demo`
+runs the whole pipeline in simulation."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from abc_core.workspace import Workspace
 
 # Prefect reads its settings when first imported: keep its home inside the workspace, and nothing phones home.
 os.environ.setdefault("PREFECT_HOME", str(Workspace.from_env().prefect_home))
+Path(os.environ["PREFECT_HOME"]).mkdir(parents=True, exist_ok=True)  # Prefect warns when it cannot create it
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 # a temporary server's first start migrates its database: more than the default 20 s on a busy machine
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
