@@ -10,6 +10,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from abc_core.eval.report import eval_report
+from abc_core.plots import pyplot, save_png
 
 # an image that fails to load says so on the page (and the browser test looks for it)
 _IMG = ('<img src="{src}" alt="{alt}" onerror="this.classList.add(\'missing\');'
@@ -55,34 +56,17 @@ def hours(value) -> str:
     return "–" if value is None else f"{value:.3f} h ({60 * value:.1f} min)"
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: Path) -> str:
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    _pyplot().close(fig)
-    tmp.replace(path)
-    return path.name
-
-
 def _hours_png(groups: dict[str, list[dict]], path: Path) -> str | None:
     if not any(groups.values()):
         return None
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 3.2))
     for ax, (key, rows) in zip(axes, groups.items(), strict=True):
         ax.barh([str(r[key]) for r in rows][::-1], [60 * r["hours"] for r in rows][::-1], color="#4c72b0")
         ax.set_title(f"minutes by {key.replace('_id', '')}", fontsize=10)
         ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_png(fig, path).name
 
 
 def _curves_png(catalog, runs: list[dict], path: Path) -> str | None:
@@ -90,7 +74,7 @@ def _curves_png(catalog, runs: list[dict], path: Path) -> str | None:
                            "('train_loss', 'val_loss', 'val_action_error') ORDER BY run_id, step")
     if not metrics:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
     for run in runs:
         for ax, name in zip(axes, ("train_loss", "val_loss", "val_action_error"), strict=True):
@@ -103,14 +87,14 @@ def _curves_png(catalog, runs: list[dict], path: Path) -> str | None:
         ax.grid(alpha=0.3)
     axes[-1].legend(fontsize=7)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_png(fig, path).name
 
 
 def _scores_png(scores: list[dict], path: Path) -> str | None:
     sim = [s for s in scores if s["mode"] == "sim"]
     if not sim:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     tasks = sorted({s["task"] for s in sim})
     fig, axes = plt.subplots(1, len(tasks), figsize=(max(5.0, 1.0 + 0.9 * len(sim)), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
@@ -124,13 +108,13 @@ def _scores_png(scores: list[dict], path: Path) -> str | None:
         ax.set_title(f"sim: {task}", fontsize=10)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_png(fig, path).name
 
 
 def _dagger_png(rounds: list[dict], path: Path) -> str | None:
     if not rounds:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
     labels = [f"{r['task']} #{r['round']}" for r in rounds]
     axes[0].bar(labels, [r["intervention_ratio"] for r in rounds], color="#c44e52")
@@ -144,7 +128,7 @@ def _dagger_png(rounds: list[dict], path: Path) -> str | None:
     for ax in axes:
         ax.set_ylim(0, 1.05)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_png(fig, path).name
 
 
 def gather(catalog) -> dict:

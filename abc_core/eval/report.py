@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
+from abc_core.plots import pyplot, save_png
+
 
 def correlations(x, y) -> dict:
     """Pearson and Spearman r with their two-sided p-values (None where fewer than 3 points or no variance)."""
@@ -64,12 +66,7 @@ def eval_report(catalog, out_dir: Path, task: str | None = None) -> dict:
 
 
 def _scatter(pairs: dict, stats_: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(pairs), figsize=(4.2 * len(pairs), 3.8))
+    fig, axes = pyplot().subplots(1, len(pairs), figsize=(4.2 * len(pairs), 3.8))
     for ax, (name, (x, y)) in zip(np.atleast_1d(axes), pairs.items(), strict=True):
         ax.scatter(x, y, s=28)
         s = stats_[name]
@@ -77,7 +74,4 @@ def _scatter(pairs: dict, stats_: dict, path: Path) -> None:
         ax.set_title(f"{name}\n{r}, n = {s['n']}", fontsize=9)
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
+    save_png(fig, path, dpi=110)

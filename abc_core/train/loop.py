@@ -30,6 +30,7 @@ from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef
 from abc_core.data.mixture import MixtureSampler, normalize_weights
 from abc_core.data.norm import NormStats
 from abc_core.models.policy import ABCPolicy, build_policy
+from abc_core.plots import pyplot, save_png
 from abc_core.train.checkpoint import latest, load_checkpoint, save_checkpoint, step_dir
 from abc_core.train.config import TrainConfig, TrainJob
 
@@ -150,12 +151,7 @@ def write_curves(run_dir: Path, history: list[dict]) -> Path | None:
     """loss_curves.png: train loss, val loss and val action error against step."""
     if not history:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, axes = pyplot().subplots(1, 2, figsize=(10, 3.6))
     for name, ax in (("train_loss", axes[0]), ("val_loss", axes[0]), ("val_action_error", axes[1])):
         points = [(h["step"], h[name]) for h in history if name in h]
         if points:
@@ -166,10 +162,7 @@ def write_curves(run_dir: Path, history: list[dict]) -> Path | None:
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    path = Path(run_dir) / "loss_curves.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, Path(run_dir) / "loss_curves.png", dpi=110)
 
 
 class Trainer:
