@@ -8,6 +8,7 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -16,12 +17,21 @@ import yaml
 ROOT = Path(__file__).parent.parent
 
 
-def api(url: str, path: str, body: dict | None = None):
+def api(url: str, path: str, body: dict | None = None, attempts: int = 6):
+    """One call to the server's REST API. Like Prefect's own client, it retries 429, 502 and 503: the server
+    answers 503 when its SQLite database is briefly locked, as it can be while `abc serve` registers deployments
+    on a busy machine."""
     request = urllib.request.Request(f"{url}{path}", data=json.dumps(body).encode() if body is not None else None,
                                      headers={"Content-Type": "application/json"},
                                      method="POST" if body is not None else "GET")
-    with urllib.request.urlopen(request, timeout=10) as r:
-        return json.loads(r.read())
+    for attempt in range(attempts):
+        try:
+            with urllib.request.urlopen(request, timeout=10) as r:
+                return json.loads(r.read())
+        except urllib.error.HTTPError as e:
+            if e.code not in (429, 502, 503) or attempt == attempts - 1:
+                raise
+            time.sleep(2**attempt)
 
 
 def free_port() -> int:
