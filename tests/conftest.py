@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -15,6 +17,7 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco: offscreen rendering on the CPU
 # Before anything imports Prefect: its home must never be the user's workspace during tests.
 os.environ["PREFECT_HOME"] = tempfile.mkdtemp(prefix="abc-test-prefect-")
+atexit.register(shutil.rmtree, os.environ["PREFECT_HOME"], ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
