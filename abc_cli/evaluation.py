@@ -8,6 +8,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from abc_core.sim import EVAL_SEED
 from abc_core.workspace import Workspace
 
 real_eval = typer.Typer(help="Real-robot trials: queue them, take the next, enter its rubric, list them.",
@@ -39,7 +40,8 @@ def _table(rows: list[dict], title: str) -> None:
 def sim_eval(checkpoint: list[str] = typer.Option([], "--checkpoint", "-c", help="catalog ids (default: all kept)"),
              task: list[str] = typer.Option(["bottles"], "--task", "-t", help='e.g. "bottles:bottles=1", "mugs"'),
              trials: int = typer.Option(10, "--trials", "-n"),
-             seed: int = typer.Option(0, "--seed", help="first seed (keep clear of the demonstrations' seeds)"),
+             seed: int = typer.Option(EVAL_SEED, "--seed", help="first seed (the default "
+                                       "range is kept clear of demonstrations and DAgger rollouts)"),
              max_seconds: float | None = typer.Option(None, "--max-seconds", help="cap on a trial's sim time"),
              videos: int = typer.Option(2, "--videos"),
              prefix: int = typer.Option(1, "--prefix"), horizon: int = typer.Option(8, "--horizon"),

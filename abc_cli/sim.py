@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
+from abc_core.sim import DEMO_SEED
 from abc_core.workspace import Workspace
 
 app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False)
@@ -46,7 +47,7 @@ def _checked(task: str, options: dict) -> str:
 def demo_data(task: str = TASK_OPT, episodes: int = typer.Option(50, "--episodes", "-n"),
               operators: int = typer.Option(3, "--operators", help="operator styles, taken in turn"),
               out: Path | None = typer.Option(None, "--out", help="default: $ABC_HOME/data/sim/<task>"),
-              seed: int = typer.Option(0, "--seed", help="first episode's seed"),
+              seed: int = typer.Option(DEMO_SEED, "--seed", help="first episode's seed"),
               workers: int | None = typer.Option(None, "--workers", "-j", help="processes (default: all cores)"),
               option: list[str] = OPTION_OPT, image_size: int = SIZE_OPT, profile: str = PROFILE_OPT) -> None:
     """Record expert demonstrations in the recorder format; then `abc prepare-data DIR` catalogs them."""

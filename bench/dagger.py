@@ -46,7 +46,7 @@ def main() -> None:
         rounds, start = [], base["last"]
         for _ in range(2):
             row = dagger_round(start, episodes=args.episodes, steps=args.steps, batch_size=8, warmup_steps=5,
-                               eval_trials=args.eval_trials, eval_seconds=args.eval_seconds, seed=1000 + len(rounds))
+                               eval_trials=args.eval_trials, eval_seconds=args.eval_seconds)
             rounds.append(row)
             start = row["new_checkpoint"]
     table = Table(title=f"DAgger rounds on this CPU ({args.episodes} rollouts, {args.steps} training steps each)")

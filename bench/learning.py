@@ -23,11 +23,11 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from abc_core.sim import DEMO_SEED, EVAL_SEED
 from bench.machine import machine_load, use_workspace
 
 TASK, OPTIONS = "bottles", {"bottles": 1}
 SPEC = "bottles:bottles=1"  #: how sim-eval and the catalog name this variant
-EVAL_SEED = 10_000  #: demonstrations use seeds 0..episodes-1
 
 
 def reference_trial(job: tuple[str, int, float]) -> tuple[float, bool]:
@@ -128,7 +128,7 @@ def main() -> None:
                  max_seconds=args.seconds)
         # the last checkpoint once more on demonstration seeds: what it fits against what it generalizes to
         seen = min(args.trials, args.episodes)
-        sim_eval([chosen[-1]["checkpoint_id"]], [SPEC], trials=seen, seed=0, videos=0, max_seconds=args.seconds)
+        sim_eval([chosen[-1]["checkpoint_id"]], [SPEC], trials=seen, seed=DEMO_SEED, videos=0, max_seconds=args.seconds)
         stages["sim-eval (policy)"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         refs = references(list(range(EVAL_SEED, EVAL_SEED + args.trials)), args.seconds)

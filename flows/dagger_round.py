@@ -15,6 +15,7 @@ from pathlib import Path
 from prefect import flow, get_run_logger
 
 from abc_core.data.dataset import EpisodeRef
+from abc_core.sim import DAGGER_BLOCK, DAGGER_SEED, EVAL_SEED
 from abc_core.train import TrainConfig, TrainJob, load_checkpoint
 from abc_core.workspace import Workspace
 from catalog import Catalog
@@ -26,12 +27,15 @@ from tasks.train import publish_run, train_policy
 
 @flow(name="dagger-round")
 def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1", episodes: int = 4,
-                 seed: int = 1000, steps: int = 200, batch_size: int = 8, lr: float = 1e-5, warmup_steps: int = 10,
-                 eval_trials: int = 4, eval_seconds: float | None = None, previous_where: str | None = None,
-                 previous_datasets: list[str] | None = None, expert: str = "careful", stall_s: float = 6.0,
-                 stray_s: float = 0.5, prefix: int = 1, horizon: int = 8, image_size: int = 224,
-                 workers: int = 2) -> dict:
-    """`checkpoint`: where the round starts (default: the newest round's result for this task)."""
+                 seed: int | None = None, steps: int = 200, batch_size: int = 8, lr: float = 1e-5,
+                 warmup_steps: int = 10, eval_trials: int = 4, eval_seconds: float | None = None,
+                 previous_where: str | None = None, previous_datasets: list[str] | None = None,
+                 expert: str = "careful", stall_s: float = 6.0, stray_s: float = 0.5, prefix: int = 1,
+                 horizon: int = 8, image_size: int = 224, workers: int = 2) -> dict:
+    """`checkpoint`: where the round starts (default: the newest round's result for this task). `seed`: the
+    rollouts' first seed (default: round r takes DAgger block r, so that no round replays another's placements)."""
+    if episodes > DAGGER_BLOCK:
+        raise ValueError(f"{episodes} rollouts in one round: at most {DAGGER_BLOCK} (a round's block of seeds)")
     logger = get_run_logger()
     ws = Workspace.from_env().create()
     catalog = Catalog(ws.catalog_path)
@@ -48,12 +52,14 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
     existing = catalog.rows("SELECT round FROM dagger_rounds WHERE round_id LIKE ?", [f"%-{digest}"])
     number = existing[0]["round"] if existing else catalog.next_round(task)
     round_id = f"dagger-r{number}-{digest}"
+    if seed is None:
+        seed = DAGGER_SEED + (number - 1) * DAGGER_BLOCK
     dataset = round_id
     runner = {"prefix": prefix, "horizon": horizon, "expert": expert, "stall_s": stall_s, "stray_s": stray_s,
               "max_seconds": eval_seconds}
 
     clock = {"start": time.perf_counter()}
-    before = evaluate({checkpoint: parent["path"]}, [task], eval_trials, 0, 1, runner, workers)
+    before = evaluate({checkpoint: parent["path"]}, [task], eval_trials, EVAL_SEED, 1, runner, workers)
     clock["evaluation"] = time.perf_counter()
     out = ws.data_dir / "dagger" / round_id
     recorded = rollouts(parent["path"], task, list(range(seed, seed + episodes)), str(out), round_id, image_size,
@@ -85,7 +91,7 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
     publish_run(str(ws.catalog_path), round_id, str(run_dir))
     new = summary["last"]
     clock["training"] = time.perf_counter()
-    after = evaluate({new: catalog.checkpoint(new)["path"]}, [task], eval_trials, 0, 1, runner, workers)
+    after = evaluate({new: catalog.checkpoint(new)["path"]}, [task], eval_trials, EVAL_SEED, 1, runner, workers)
     clock["evaluation after"] = time.perf_counter()
 
     def progress(result):

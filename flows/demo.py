@@ -20,7 +20,6 @@ from tasks.sim import demonstrations
 
 TASK = "bottles:bottles=1"
 DATASET = "sim-bottles1"
-DEMO_SEED, DAGGER_SEED = 100, 1000  #: evaluation takes seeds 0.., so no trial replays a training placement
 
 
 @flow(name="demo")
@@ -30,17 +29,17 @@ def demo(episodes: int = 24, pretrain_steps: int = 600, finetune_steps: int = 10
     """`seconds`: the sim-time cap of an evaluation trial (the expert needs 3.5 to 8 s)."""
     ws = Workspace.from_env().create()
     raw = ws.data_dir / "sim-demos"
-    demonstrations(TASK, episodes, str(raw), seed=DEMO_SEED, workers=workers)
+    demonstrations(TASK, episodes, str(raw), workers=workers)
     prepare_data([str(raw)], "recorder", DATASET, category="pick-and-place", val_fraction=0.15, workers=workers)
     base = pretrain(datasets=[DATASET], steps=pretrain_steps, batch_size=16, lr=3e-4, warmup_steps=50,
                     eval_every=100, checkpoint_every=pretrain_steps, run_name="demo-pretrain")["last"]
-    evaluation = {"trials": trials, "seed": 0, "max_seconds": seconds, "workers": workers}
+    evaluation = {"trials": trials, "max_seconds": seconds, "workers": workers}  # on the held-out seeds
     sim_eval([base], [TASK], **evaluation)
     queue = real_eval_queue([base], [TASK], trials=real_trials)
     tuned = finetune(base, datasets=[DATASET], where="operator_id = 'op-careful'", steps=finetune_steps,
                      batch_size=16, lr=1e-4, warmup_steps=10, eval_every=finetune_steps,
                      checkpoint_every=finetune_steps, run_name="demo-finetune")["last"]
-    round_ = dagger_round(tuned, TASK, episodes=dagger_episodes, seed=DAGGER_SEED, steps=dagger_steps,
+    round_ = dagger_round(tuned, TASK, episodes=dagger_episodes, steps=dagger_steps,
                           batch_size=16, eval_trials=trials, eval_seconds=seconds, previous_datasets=[DATASET],
                           workers=workers)
     checkpoints = [base, tuned, round_["new_checkpoint"]]

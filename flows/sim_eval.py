@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from prefect import flow, get_run_logger
 
+from abc_core.sim import EVAL_SEED
 from abc_core.workspace import Workspace
 from catalog import Catalog
 from tasks.evaluate import publish_scores, sim_trials
@@ -45,17 +46,18 @@ def evaluate(checkpoints: dict[str, str], tasks: list[str], trials: int, seed: i
 
 
 @flow(name="sim-eval")
-def sim_eval(checkpoints: list[str] | None = None, tasks: list[str] | None = None, trials: int = 10, seed: int = 0,
-             videos: int = 2, prefix: int = 1, horizon: int = 8, workers: int = 2,
+def sim_eval(checkpoints: list[str] | None = None, tasks: list[str] | None = None, trials: int = 10,
+             seed: int = EVAL_SEED, videos: int = 2, prefix: int = 1, horizon: int = 8, workers: int = 2,
              max_seconds: float | None = None, profile: str = "fast") -> dict:
-    """`checkpoints`: catalog ids (default: all kept); `tasks`: e.g. ["bottles:bottles=1", "mugs"]."""
+    """`checkpoints`: catalog ids (default: all kept); `tasks`: e.g. ["bottles:bottles=1", "mugs"]; trials take
+    seeds `seed`.. (default: the evaluation range, which no demonstration or DAgger rollout uses)."""
     catalog = Catalog(Workspace.from_env().create().catalog_path)
     runner = {"prefix": prefix, "horizon": horizon, "max_seconds": max_seconds, "profile": profile}
     return evaluate(resolve(catalog, checkpoints), tasks or ["bottles"], trials, seed, videos, runner, workers)
 
 
 @flow(name="sim-eval-sweep")
-def sim_eval_sweep(tasks: list[str] | None = None, trials: int = 10, seed: int = 0, videos: int = 1,
+def sim_eval_sweep(tasks: list[str] | None = None, trials: int = 10, seed: int = EVAL_SEED, videos: int = 1,
                    prefix: int = 1, horizon: int = 8, workers: int = 2, max_seconds: float | None = None) -> dict:
     """Every kept checkpoint without sim results for `tasks` gets them (what the schedule runs)."""
     return sim_eval(None, tasks, trials, seed, videos, prefix, horizon, workers, max_seconds)

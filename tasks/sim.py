@@ -8,11 +8,13 @@ from prefect import get_run_logger, task
 from prefect.cache_policies import NONE
 
 from abc_core.eval.sim import parse_task
+from abc_core.sim import DEMO_SEED
 from abc_core.sim.demos import generate
 
 
 @task(name="sim-demonstrations", cache_policy=NONE)
-def demonstrations(task_spec: str, episodes: int, out: str, seed: int = 0, workers: int | None = None) -> list[str]:
+def demonstrations(task_spec: str, episodes: int, out: str, seed: int = DEMO_SEED,
+                   workers: int | None = None) -> list[str]:
     """`episodes` expert demonstrations (seeds seed..; the operator styles in turn) under `out`; a rerun records
     only those missing."""
     name, options = parse_task(task_spec)

@@ -128,6 +128,7 @@ def test_one_tiny_round_updates_the_catalog_and_trains_a_child(workspace, tmp_pa
 
     from abc_core.data.dataset import EpisodeRef
     from abc_core.formats import synthetic
+    from abc_core.sim import DAGGER_BLOCK, DAGGER_SEED, EVAL_SEED
     from abc_core.train import train
     from catalog import Catalog
     from flows.dagger_round import dagger_round
@@ -156,3 +157,14 @@ def test_one_tiny_round_updates_the_catalog_and_trains_a_child(workspace, tmp_pa
                          eval_seconds=1.0, stall_s=1.0, image_size=64)
     assert again["round_id"] == row["round_id"]  # a rerun resumes the same round
     assert catalog.rows("SELECT count(*) AS n FROM dagger_rounds")[0]["n"] == 1
+
+    # seeds: round r's rollouts take the r-th DAgger block, both evaluations the held-out range
+    second = dagger_round(episodes=1, steps=2, batch_size=4, warmup_steps=1, eval_trials=1, eval_seconds=1.0,
+                          stall_s=1.0, image_size=64)  # from the last round's checkpoint
+    assert second["round"] == 2 and second["parent_checkpoint"] == row["new_checkpoint"]
+    recorded = catalog.rows("SELECT dataset, episode_id FROM episodes WHERE dataset LIKE 'dagger-%' ORDER BY ALL")
+    assert [(r["dataset"], r["episode_id"]) for r in recorded] == [
+        (row["dataset"], f"{row['round_id']}-seed{DAGGER_SEED:05d}"),
+        (row["dataset"], f"{row['round_id']}-seed{DAGGER_SEED + 1:05d}"),
+        (second["dataset"], f"{second['round_id']}-seed{DAGGER_SEED + DAGGER_BLOCK:05d}")]
+    assert {t["seed"] for t in catalog.rows("SELECT seed FROM trials")} == {EVAL_SEED}

@@ -4,6 +4,7 @@ import pytest
 from typer.testing import CliRunner
 
 from abc_cli.main import app
+from abc_core.sim import EVAL_SEED
 from catalog import Catalog
 
 runner = CliRunner()
@@ -34,14 +35,14 @@ def test_demo_runs_the_whole_dag_and_a_rerun_resumes(workspace):
     ancestors = catalog.rows("SELECT ancestor FROM checkpoint_lineage WHERE checkpoint_id = ? ORDER BY depth",
                              [dagger[0]["new_checkpoint"]])
     assert [a["ancestor"].split("/")[0] for a in ancestors] == [runs["finetune"], runs["pretrain"]]
-    # every checkpoint scored in sim on the held-out seed 0; the first one's real-robot trials queued, not scored
+    # every checkpoint scored in sim on the first held-out seed; the first one's real-robot trials queued, not scored
     scored = catalog.rows("SELECT checkpoint_id, seed FROM trials WHERE mode = 'sim' ORDER BY checkpoint_id")
     assert {s["checkpoint_id"].split("/")[0] for s in scored} == set(runs.values()) and {s["seed"] for s in scored} \
-        == {0}
+        == {EVAL_SEED}
     real = catalog.rows("SELECT checkpoint_id, status FROM trials WHERE mode = 'real'")
     assert [r["status"] for r in real] == ["queued", "queued"] and real[0]["checkpoint_id"].startswith("demo-pretrain/")
     demo_seeds = catalog.rows("SELECT episode_id FROM episodes WHERE dataset = 'sim-bottles1' ORDER BY episode_id")
-    assert [e["episode_id"] for e in demo_seeds] == [f"bottles-bottles1-seed{s:05d}" for s in (100, 101, 102)]
+    assert [e["episode_id"] for e in demo_seeds] == [f"bottles-bottles1-seed{s:05d}" for s in range(3)]
     assert (workspace.report_dir / "index.html").is_file() and list(workspace.evals_dir.rglob("*.mp4"))
     output = result.output.replace("\n", "")
     assert str(workspace.report_dir / "index.html") in output and "real-robot queue" in result.output

@@ -83,14 +83,15 @@ def trained_checkpoint(workspace, tmp_path):
 
 @pytest.mark.usefixtures("prefect_harness")
 def test_sim_eval_then_the_sweep_fills_in_only_what_is_missing(workspace, trained_checkpoint):
+    from abc_core.sim import EVAL_SEED
     from flows.sim_eval import sim_eval, sim_eval_sweep
 
     out = sim_eval([trained_checkpoint], ["bottles:bottles=1"], trials=2, videos=1, max_seconds=1.0, workers=2)
     assert out["trials_run"] == 2
     catalog = Catalog(workspace.catalog_path)
     trials = catalog.rows("SELECT * FROM trials ORDER BY seed")
-    assert [(t["seed"], t["mode"], t["status"], t["max_score"]) for t in trials] == [(0, "sim", "scored", 1),
-                                                                                    (1, "sim", "scored", 1)]
+    assert [(t["seed"], t["mode"], t["status"], t["max_score"]) for t in trials] == [
+        (EVAL_SEED, "sim", "scored", 1), (EVAL_SEED + 1, "sim", "scored", 1)]  # by default, the held-out seeds
     assert trials[0]["video"] and count_video_frames(trials[0]["video"]) == 30 and trials[1]["video"] is None
     assert json.loads(trials[0]["config"])["prefix"] == 1
     items = catalog.rows("SELECT item, points, max_points FROM scores WHERE trial_id = ?", [trials[0]["trial_id"]])
@@ -98,6 +99,6 @@ def test_sim_eval_then_the_sweep_fills_in_only_what_is_missing(workspace, traine
 
     assert sim_eval_sweep(["bottles:bottles=1"], trials=2, max_seconds=1.0)["trials_run"] == 0  # nothing missing
     again = sim_eval_sweep(["bottles:bottles=1"], trials=3, max_seconds=1.0)
-    assert again["trials_run"] == 1 and again["results"][0]["seed"] == 2
+    assert again["trials_run"] == 1 and again["results"][0]["seed"] == EVAL_SEED + 2
     scores = catalog.rows("SELECT * FROM checkpoint_scores")
     assert scores[0]["trials"] == 3 and scores[0]["mode"] == "sim"

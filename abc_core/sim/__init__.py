@@ -3,6 +3,12 @@
 import ctypes.util
 import os
 
+#: Where each use of the simulator takes its seeds (a seed fixes a task's placement). The ranges do not overlap, so
+#: no evaluation trial replays a placement a policy was trained on: expert demonstrations from DEMO_SEED,
+#: evaluation trials (sim-eval, the sweep, a DAgger round's before and after, the benchmarks) from EVAL_SEED,
+#: DAgger rollouts from DAGGER_SEED, a block of DAGGER_BLOCK seeds per round.
+DEMO_SEED, EVAL_SEED, DAGGER_SEED, DAGGER_BLOCK = 0, 10_000, 20_000, 1000
+
 
 def offscreen_backend() -> str:
     """EGL where its library is installed, else OSMesa (both render on the CPU without a display)."""

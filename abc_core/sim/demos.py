@@ -17,6 +17,7 @@ from tqdm import tqdm
 from abc_core import layout
 from abc_core.episode import Subtask
 from abc_core.formats.recorder import EpisodeRecorder
+from abc_core.sim import DEMO_SEED
 from abc_core.sim.env import RolloutVideo, SimEnv, StepInfo, make_env
 from abc_core.sim.experts import STYLES, Driver, expert_for, style
 
@@ -87,7 +88,7 @@ def _record(spec: DemoSpec, out: Path) -> tuple[str, bool]:
     return str(folder), info.rubric.strict_success
 
 
-def generate(task: str, episodes: int, out: Path, operators: int = len(STYLES), seed: int = 0,
+def generate(task: str, episodes: int, out: Path, operators: int = len(STYLES), seed: int = DEMO_SEED,
              workers: int | None = None, progress: bool = True, **spec_options) -> list[Path]:
     """Record `episodes` expert demonstrations (seeds seed, seed+1, ...; styles taken in turn from the first
     `operators`) into `out`, in parallel processes. Episodes already recorded are kept, so a rerun resumes."""
