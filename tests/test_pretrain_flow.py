@@ -13,6 +13,7 @@ pytestmark = pytest.mark.usefixtures("prefect_harness")
 
 def test_pretrain_selects_by_sql_trains_and_resumes(workspace, tmp_path):
     from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
 
     from flows.prepare_data import prepare_data
     from flows.pretrain import pretrain
@@ -35,13 +36,14 @@ def test_pretrain_selects_by_sql_trains_and_resumes(workspace, tmp_path):
 
     import asyncio
 
-    async def artifact_keys():
+    async def artifact_keys(wanted: set[str]) -> set[str]:
         async with get_client() as client:
-            return {a.key for a in await client.read_artifacts()}
+            found = await client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(
+                any_=sorted(wanted))))
+            return {a.key for a in found}
 
-    keys = asyncio.run(artifact_keys())
-    assert any(k.startswith("checkpoints-pretrain-tiny") for k in keys)
-    assert any(k.startswith("loss-curves-pretrain-tiny") for k in keys)
+    wanted = {f"checkpoints-{summary['run_id']}", f"loss-curves-{summary['run_id']}"}
+    assert asyncio.run(artifact_keys(wanted)) == wanted
 
     from flows.finetune import finetune
 
