@@ -152,7 +152,7 @@ def main() -> None:
                           str(c["step"] * args.batch_size),
                           *(f"{v:.4f}" if v is not None else "-" for v in values),
                           f"{s['progress']:.0%}", f"{s['strict_success']:.0%}", f"{share:.0%}")
-        s = scores(catalog, chosen[-1]["checkpoint_id"], 0, seen)
+        s = scores(catalog, chosen[-1]["checkpoint_id"], DEMO_SEED, seen)
         table.add_row(f"{chosen[-1]['checkpoint_id']} on {seen} demonstration seeds", "", "", "", "", "", "",
                       f"{s['progress']:.0%}", f"{s['strict_success']:.0%}",
                       f"{s['progress'] / expert_progress:.0%}" if expert_progress else "-")
