@@ -2,15 +2,27 @@
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test bench bench-learning system
+.PHONY: demo test lock bench bench-learning system
 
-$(BIN)/.installed: pyproject.toml
-	python3 -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	# torch first: the CPU 2.13.0 wheel on this disk; the project's range then installs nothing more for it
-	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev]'
+# Exactly the versions the suite was tested with: requirements.lock pins every package with its hashes (torch as
+# the CPU 2.13.0 wheel on this disk), and the project goes in on top of it with the locked setuptools, adding
+# nothing. A changed lock or pyproject.toml builds the venv anew, so nothing stale stays in it.
+LOCK := requirements.lock
+$(BIN)/.installed: pyproject.toml $(LOCK)
+	python3 -m venv --clear $(VENV)
+	$(BIN)/pip install -q --require-hashes -r $(LOCK)
+	$(BIN)/pip install -q --no-deps --no-build-isolation -e .
 	touch $@
+
+# Refresh the lock on purpose (a new dependency, a range changed, or to move to newer releases), then `make test`
+# and commit it: by default every package moves to the newest release its range admits; to move one only,
+# `make lock LOCK_ARGS="--upgrade-package mujoco"`; to keep every pin that still fits, `make lock LOCK_ARGS=`.
+LOCK_VENV := .venv-lock
+LOCK_ARGS ?= --upgrade
+lock:
+	[ -x $(LOCK_VENV)/bin/pip-compile ] || (python3 -m venv $(LOCK_VENV) && $(LOCK_VENV)/bin/pip install -q pip-tools==7.7.0)
+	$(LOCK_VENV)/bin/pip-compile -q $(LOCK_ARGS) --extra dev --generate-hashes --allow-unsafe --strip-extras \
+		--no-emit-index-url --no-emit-find-links -o $(LOCK) pyproject.toml requirements.in
 
 demo: $(BIN)/.installed system
 	$(BIN)/abc demo

@@ -1,4 +1,4 @@
-"""ABC-Sim benchmark: `python -m bench.sim [--seeds 10] [--image-size 224]`.
+"""ABC-Sim benchmark: `python -m bench.sim [--seeds 10] [--image-size 224] [--success-only [--json F]]`.
 
 Measured in one run and printed as tables, with the machine's load at start and end:
 1. control steps/s (30 Hz steps of 8 physics substeps at 240 Hz) on the bottles scene with six bottles, without
@@ -7,18 +7,22 @@ Measured in one run and printed as tables, with the machine's load at start and 
 3. expert episodes/minute per task: physics only (what the success table costs), and recorded (rendered at the
    image size and encoded to the recorder format, one process, one episode per task);
 4. the experts' success table: strict success and mean progress per task and operator style over seeds
-   0..N-1 (bottles with 1 and with 6 bottles), run across all cores.
+   0..N-1 (bottles with 1 and with 6 bottles), run across all cores. `--success-only` measures only this
+   (`--json F` also writes it as {"mujoco": version, "rows": [{task, style, success, progress, seconds}]}), which
+   is how `bench.physics` compares MuJoCo releases.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import mujoco
 import numpy as np
 from rich.console import Console
 from rich.table import Table
@@ -74,14 +78,54 @@ def expert_trial(job: tuple[str, dict, str, int]) -> tuple[str, dict, str, int, 
     return task, options, style, seed, info.rubric.strict_success, info.rubric.progress, cpu, info.step
 
 
+def expert_success(seeds: int) -> list[dict]:
+    """Strict success, mean progress and mean episode length per task variant and operator style, the episodes
+    run across all cores."""
+    jobs = [(task, options, style, seed) for task in EXPERTS for options in VARIANTS.get(task, [{}])
+            for style in STYLES for seed in range(seeds)]
+    with ProcessPoolExecutor(multiprocessing.cpu_count(), mp_context=multiprocessing.get_context("forkserver")) as pool:
+        trials = list(pool.map(expert_trial, jobs))
+    rows = []
+    for task in EXPERTS:
+        for options in VARIANTS.get(task, [{}]):
+            for style in STYLES:
+                mine = [t for t in trials if t[0] == task and t[1] == options and t[2] == style]
+                rows.append({"task": variant_name(task, options), "style": style,
+                             "success": float(np.mean([t[4] for t in mine])),
+                             "progress": float(np.mean([t[5] for t in mine])),
+                             "seconds": float(np.mean([t[7] for t in mine]) / 30),
+                             "episodes_per_cpu_minute": len(mine) / (sum(t[6] for t in mine) / 60)})
+    return rows
+
+
+def success_table(rows: list[dict], seeds: int) -> Table:
+    table = Table(title=f"scripted experts on MuJoCo {mujoco.__version__}: strict success and mean progress over "
+                        f"seeds 0..{seeds - 1}")
+    for column in ("task", *STYLES, "mean episode (s)"):
+        table.add_column(column)
+    for task in dict.fromkeys(r["task"] for r in rows):
+        mine = {r["style"]: r for r in rows if r["task"] == task}
+        cells = [f"{mine[s]['success']:.0%} ({mine[s]['progress']:.0%})" for s in STYLES]
+        table.add_row(task, *cells, f"{np.mean([r['seconds'] for r in mine.values()]):.1f}")
+    return table
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10, help="seeds per task and style in the success table")
     parser.add_argument("--image-size", type=int, default=224)
+    parser.add_argument("--success-only", action="store_true", help="measure only the experts' success table")
+    parser.add_argument("--json", type=Path, help="with --success-only: also write the table to this file")
     args = parser.parse_args()
     console = Console()
     load_start = machine_load()
     size = args.image_size
+    if args.success_only:
+        rows = expert_success(args.seeds)
+        console.print(success_table(rows, args.seeds))
+        if args.json:
+            args.json.write_text(json.dumps({"mujoco": mujoco.__version__, "seeds": args.seeds, "rows": rows}))
+        return
 
     rates = Table(title=f"ABC-Sim speed on this CPU ({size}×{size} cameras)")
     for column in ("measure", "value"):
@@ -91,25 +135,11 @@ def main() -> None:
     for profile in ("fast", "quality"):
         rates.add_row(f"3-camera observations/s, {profile}", f"{observation_rate(profile, size):.1f}")
 
-    jobs = [(task, options, style, seed) for task in EXPERTS for options in VARIANTS.get(task, [{}])
-            for style in STYLES for seed in range(args.seeds)]
-    with ProcessPoolExecutor(multiprocessing.cpu_count(), mp_context=multiprocessing.get_context("forkserver")) as pool:
-        trials = list(pool.map(expert_trial, jobs))
-    success = Table(title=f"scripted experts: strict success and mean progress over seeds 0..{args.seeds - 1}")
-    for column in ("task", *STYLES, "mean episode (s)"):
-        success.add_column(column)
-    for task in EXPERTS:
-        for options in VARIANTS.get(task, [{}]):
-            mine = [t for t in trials if t[0] == task and t[1] == options]
-            cells = []
-            for style in STYLES:
-                rows = [t for t in mine if t[2] == style]
-                cells.append(f"{np.mean([t[4] for t in rows]):.0%} ({np.mean([t[5] for t in rows]):.0%})")
-            seconds = np.mean([t[7] for t in mine]) / 30
-            success.add_row(variant_name(task, options), *cells, f"{seconds:.1f}")
-            cpu_minutes = sum(t[6] for t in mine) / 60
-            rates.add_row(f"expert episodes/min, physics only: {variant_name(task, options)}",
-                          f"{len(mine) / cpu_minutes:.1f}")
+    rows = expert_success(args.seeds)
+    for task in dict.fromkeys(r["task"] for r in rows):
+        mine = [r for r in rows if r["task"] == task]
+        rates.add_row(f"expert episodes/min, physics only: {task}",
+                      f"{len(mine) / sum(1 / r['episodes_per_cpu_minute'] for r in mine):.1f}")
     with tempfile.TemporaryDirectory() as tmp:
         for task in EXPERTS:
             options = VARIANTS.get(task, [{}])[0]
@@ -118,7 +148,7 @@ def main() -> None:
             rates.add_row(f"expert episodes/min, recorded: {variant_name(task, options)}",
                           f"{60 / (time.perf_counter() - start):.2f}")
     console.print(rates)
-    console.print(success)
+    console.print(success_table(rows, args.seeds))
     console.print(f"machine load (1/5/15 min) at start {load_start}, at end {machine_load()}; "
                   f"{multiprocessing.cpu_count()} cores")
 

@@ -46,28 +46,42 @@ def test_placement_is_seeded_and_plates_rest_flat(dishrack):
     assert (r.score, r.max_score, r.progress, r.strict_success) == (0, 6, 0.0, False)
 
 
+def facing(normal):
+    """The orientation of a plate whose face normal is `normal`."""
+    quat = np.empty(4)
+    mujoco.mju_quatZ2Vec(quat, np.asarray(normal, float) / np.linalg.norm(normal))
+    return quat
+
+
+def plate_items(rubric, i):
+    return {k: v for k, v in rubric.items.items() if k.startswith(f"plate{i} ")}
+
+
 def test_plates_standing_in_the_slots_score_in_rack_and_placed(dishrack):
     task, station = dishrack
     task.reset(station, seed=0, joints14=HOME)
-    # a plate lying flat across the tines is on the rack, but not in it
-    set_free_pose(station, "plate1", task.rack_centre(station) + [0, 0, 0.16])
-    settle(task, station, 1.5)
-    assert task.rubric(station).score == 0 and "rack" in task.touching(station, 1)
-    on_edge = np.empty(4)
-    mujoco.mju_quatZ2Vec(on_edge, np.array([0, 1.0, 0]))  # face normal along y, across the slot
-    for i, side in enumerate(SIDES):
-        set_free_pose(station, f"plate{i}", task.slot_centre(station, side) + [0, 0, 0.01], on_edge)
+    # a plate lying flat across the tines, either way up, is on the rack, but not in it
+    for face in (1, -1):
+        set_free_pose(station, "plate1", task.rack_centre(station) + [0, 0, 0.16], facing([0, 0, face]))
+        settle(task, station, 1.5)
+        assert task.rubric(station).score == 0 and "rack" in task.touching(station, 1)
+    # let go of in their slots a little off vertical, the plates fall against the tines and stay there: a plate
+    # leaning in its slot is placed correctly, however far it leans (the slot's tines decide that, not the rubric)
+    for i, (side, lean) in enumerate(zip(SIDES, (0.2, -0.2), strict=True)):
+        set_free_pose(station, f"plate{i}", task.slot_centre(station, side) + [0, 0, 0.01], facing([0, 1, lean]))
     settle(task, station, 1.5)
     r = task.rubric(station)
     assert r.items == {"plate0 picked up": 0, "plate0 in rack": 1, "plate0 placed correctly": 1,
                        "plate1 picked up": 0, "plate1 in rack": 1, "plate1 placed correctly": 1}
-    # one knocked over in its slot: still in the rack, no longer placed correctly
-    tilted = np.empty(4)
-    mujoco.mju_quatZ2Vec(tilted, np.array([0, 1.0, 1.0]) / np.sqrt(2))
-    set_free_pose(station, "plate1", task.slot_centre(station, "right") + [0, 0, 0.01], tilted)
+    leans = [np.degrees(np.arcsin(abs(task.plate(station, i)[1][2]))) for i in range(2)]
+    assert max(leans) > 10  # really leaning on the tines, not balanced on edge
+    # one dropped in across the slots, face along the rack's rows: in the rack, not placed correctly; the other
+    # plate's score does not change
+    set_free_pose(station, "plate1", task.slot_centre(station, "right") + [0, 0, 0.02], facing([1, 0, 0]))
     settle(task, station, 1.5)
-    r = task.rubric(station)
-    assert r.items["plate1 in rack"] == 1 and r.items["plate1 placed correctly"] == 0 and r.score == 3
+    after = task.rubric(station)
+    assert plate_items(after, 1) == {"plate1 picked up": 0, "plate1 in rack": 1, "plate1 placed correctly": 0}
+    assert plate_items(after, 0) == plate_items(r, 0) and after.score == 3
 
 
 def test_a_plate_picked_up_then_dropped_on_the_table_scores_only_picked_up(dishrack):

@@ -35,7 +35,12 @@ SPAWN_BEARING = (np.radians(3), np.radians(15))
 BASES_Y = (0.0, 2 * CENTRE_Y)
 RACK_JITTER = (0.015, 0.01)
 LIFTED = 0.03  #: how far (m) above its resting height a plate counts as picked up
-UPRIGHT_DEG = 20.0  #: largest angle between a placed plate's face normal and the horizontal
+# A plate let go of in its slot does not stay vertical: it falls against a row of tines, and how far depends on
+# where across the slot its rim ends up (lip, foot or rim against the tines: 20-39 degrees were seen), which is
+# the solver's business. The steepest lean the slot itself allows is its diagonal: rim against one row of tines,
+# face on the top of the other. A plate leaning further is lying on the tines, not standing in its slot.
+LEAN_LIMIT_DEG = float(np.degrees(np.arctan2(2 * SLOT_HALF_WIDTH, TINE_HEIGHT - 2 * RAIL_RADIUS)))  # 43 degrees
+ALONG_SLOT_DEG = 30.0  #: largest angle between a placed plate's face and the slot's length (x)
 AT_REST = (0.05, 0.5)  #: largest linear (m/s) and angular (rad/s) speed of a placed plate
 
 
@@ -111,6 +116,11 @@ class Dishrack(SimTask):
         body = station.data.body(f"plate{i}")
         return body.xpos.copy(), body.xmat.reshape(3, 3)[:, 2].copy()
 
+    def lowest_rim_point(self, station: Station, i: int) -> float:
+        """Height of the lowest point of a plate's edge circle."""
+        (_, _, z), normal = self.plate(station, i)
+        return z - PLATE_RADIUS * np.sqrt(max(0.0, 1 - normal[2] ** 2))
+
     def touching(self, station: Station, i: int) -> set[str]:
         """What plate i touches: 'pad', 'table', 'rack' or another body's name."""
         model, data = station.model, station.data
@@ -133,20 +143,25 @@ class Dishrack(SimTask):
         return found
 
     def in_rack(self, station: Station, i: int) -> bool:
-        (x, y, z), _ = self.plate(station, i)
+        """Let go of over the rack with its edge down among the tines (a quarter of their height below their tops;
+        a plate lying on top of them, either way up, has its edge at their tops: on the rack, not in it)."""
+        (x, y, _), _ = self.plate(station, i)
         rx, ry, _ = self.rack_centre(station)
-        inside = abs(x - rx) < RACK_HALF[0] and abs(y - ry) < RACK_HALF[1] and RACK_TOP < z < RACK_TOP + 0.12
+        over = abs(x - rx) < RACK_HALF[0] and abs(y - ry) < RACK_HALF[1]
+        down = RACK_TOP < self.lowest_rim_point(station, i) < RACK_TOP + 0.75 * TINE_HEIGHT
         touching = self.touching(station, i)
-        return inside and "rack" in touching and "pad" not in touching
+        return over and down and "rack" in touching and "pad" not in touching
 
     def placed(self, station: Station, i: int) -> bool:
-        """Standing on edge in a slot, at rest."""
+        """Standing on edge in a slot, at rest: over a slot, its face along the slot, leaning no further than the
+        slot lets it."""
         if not self.in_rack(station, i):
             return False
         (_, y, _), normal = self.plate(station, i)
         ry = self.rack_centre(station)[1]
         in_slot = any(abs(y - ry - sy) < SLOT_HALF_WIDTH for sy in SLOTS_Y)
-        upright = abs(normal[2]) < np.sin(np.radians(UPRIGHT_DEG))
+        along = abs(normal[0]) < np.sin(np.radians(ALONG_SLOT_DEG))
+        upright = abs(normal[2]) < np.sin(np.radians(LEAN_LIMIT_DEG)) and along
         velocity = station.data.qvel[station.model.joint(f"plate{i}").dofadr[0]:][:6]
         still = np.linalg.norm(velocity[:3]) < AT_REST[0] and np.linalg.norm(velocity[3:]) < AT_REST[1]
         return in_slot and upright and still
