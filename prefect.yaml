@@ -29,7 +29,7 @@ deployments:
   - name: default
     entrypoint: flows/pretrain.py:pretrain
     description: pretrain ABC-DiT on catalog episodes (SQL selection or mixture); reruns resume
-    parameters: {preset: tiny, conditioning: xattn, steps: 2000, batch_size: 32}
+    parameters: {preset: tiny, conditioning: xattn, train: {steps: 2000, batch_size: 32}}
     work_pool: {name: abc}
   - name: default
     entrypoint: flows/sim_eval.py:sim_eval
@@ -51,10 +51,10 @@ deployments:
   - name: default
     entrypoint: flows/finetune.py:finetune
     description: finetune a catalog checkpoint on SQL-selected episodes (LR 1e-5); checkpoints record the parent
-    parameters: {checkpoint: "", steps: 1000}
+    parameters: {checkpoint: "", train: {steps: 1000}}
     work_pool: {name: abc}
   - name: default
     entrypoint: flows/dagger_round.py:dagger_round
     description: one DAgger round in sim (expert watching through a simulated passive leader), 80:10:10 training
-    parameters: {task: "bottles:bottles=1", episodes: 4, steps: 200}
+    parameters: {task: "bottles:bottles=1", episodes: 4, train: {steps: 200}}
     work_pool: {name: abc}

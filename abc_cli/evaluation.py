@@ -5,36 +5,20 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
+from abc_cli.output import console, fail, print_rows
 from abc_core.sim import EVAL_SEED
 from abc_core.workspace import Workspace
 
 real_eval = typer.Typer(help="Real-robot trials: queue them, take the next, enter its rubric, list them.",
                         no_args_is_help=True, add_completion=False)
 report = typer.Typer(help="Reports over the catalog.", invoke_without_command=True, add_completion=False)
-console = Console()
 
 
 def _catalog():
     from catalog import Catalog
 
     return Catalog(Workspace.from_env().create().catalog_path)
-
-
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
-
-
-def _table(rows: list[dict], title: str) -> None:
-    table = Table(title=title)
-    for column in rows[0] if rows else []:
-        table.add_column(column)
-    for r in rows:
-        table.add_row(*[f"{v:.3f}" if isinstance(v, float) else ("" if v is None else str(v)) for v in r.values()])
-    console.print(table)
 
 
 def sim_eval(checkpoint: list[str] = typer.Option([], "--checkpoint", "-c", help="catalog ids (default: all kept)"),
@@ -51,26 +35,24 @@ def sim_eval(checkpoint: list[str] = typer.Option([], "--checkpoint", "-c", help
 
     out = flow(checkpoint or None, task, trials, seed, videos=videos, prefix=prefix, horizon=horizon,
                workers=workers, max_seconds=max_seconds)
-    _table(out["scores"], f"sim scores ({out['trials_run']} trials run)")
+    print_rows(out["scores"], f"sim scores ({out['trials_run']} trials run)")
 
 
 @real_eval.command("queue")
 def queue(checkpoint: list[str] = typer.Option(..., "--checkpoint", "-c"),
           task: list[str] = typer.Option(["bottles"], "--task", "-t"), trials: int = typer.Option(10, "--trials")):
     """Queue real-robot trials until each checkpoint has TRIALS of them per task (a rerun adds none)."""
-    from abc_core.eval.sim import parse_task, rubric_template
-    from abc_core.sim.tasks import make_task
+    from abc_core.eval.sim import scoring_sheet
 
     catalog = _catalog()
     for spec in task:
         try:
-            name, options = parse_task(spec)
-            items, limit = rubric_template(name, **options), make_task(name, **options).time_limit_s
+            items, limit = scoring_sheet(spec)
             for c in checkpoint:
                 ids = catalog.queue_real_trials(c, spec, trials, items, limit)
                 console.print(f"queued {len(ids)} more trials of {c} on {spec} ({trials} in all)")
         except (KeyError, ValueError) as e:
-            _fail(str(e).strip("'\""))
+            fail(str(e).strip("'\""))
 
 
 @real_eval.command("next")
@@ -102,12 +84,12 @@ def score(trial_id: str, item: list[str] = typer.Option([], "--item", "-i", help
     for entry in item:
         name, sep, value = entry.rpartition("=")
         if not sep or not value.strip().lstrip("-").isdigit():
-            _fail(f"--item {entry!r}: expected ITEM=POINTS")
+            fail(f"--item {entry!r}: expected ITEM=POINTS")
         points[name.strip()] = int(value)
     try:
         result = _catalog().score_real_trial(trial_id, points, operator, duration)
     except ScoreRejected as e:
-        _fail(str(e))
+        fail(str(e))
     console.print(f"{trial_id}: {result['score']}/{result['max_score']}"
                   f"{' (strict success)' if result['strict_success'] else ''}")
 
@@ -115,10 +97,7 @@ def score(trial_id: str, item: list[str] = typer.Option([], "--item", "-i", help
 @real_eval.command("list")
 def list_trials(status: str | None = typer.Option(None, "--status", help="queued or scored")) -> None:
     """Real trials and their scores."""
-    where, params = ("AND status = ?", [status]) if status else ("", [])
-    rows = _catalog().rows(f"SELECT trial_id, status, score, max_score, operator, scored_at FROM trials "
-                           f"WHERE mode = 'real' {where} ORDER BY queued_at, trial_id", params)
-    _table(rows, "real trials")
+    print_rows(_catalog().real_trials(status), "real trials")
 
 
 @report.callback()
@@ -130,7 +109,7 @@ def report_page(ctx: typer.Context,
     from abc_core.report import write_report
 
     ws = Workspace.from_env().create()
-    page = write_report(_catalog(), out or ws.report_dir, str(ws.root))
+    page = write_report(_catalog().workspace_summary(), out or ws.report_dir, str(ws.root))
     console.print(f"report: {page}")
 
 
@@ -141,7 +120,7 @@ def report_eval(task: str | None = typer.Option(None, "--task", "-t"),
     from abc_core.eval.report import eval_report
 
     out = out or Workspace.from_env().create().evals_dir / "report"
-    result = eval_report(_catalog(), out, task)
-    _table(result["rows"], "checkpoints")
-    _table([{"pair": k, **v} for k, v in result["correlations"].items()], "correlations")
+    result = eval_report(_catalog().checkpoint_table(task), out)
+    print_rows(result["rows"], "checkpoints")
+    print_rows([{"pair": k, **v} for k, v in result["correlations"].items()], "correlations")
     console.print(f"scatter plots: {result['plot']}")

@@ -9,13 +9,14 @@ from enum import StrEnum
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
 from abc_cli.evaluation import real_eval as real_eval_app
 from abc_cli.evaluation import report as report_app
 from abc_cli.evaluation import sim_eval as sim_eval_command
+from abc_cli.output import console, fail, print_rows, print_table
+from abc_cli.settings import config_options
 from abc_cli.sim import app as sim_app
+from abc_core.train.config import DaggerConfig, FinetuneConfig, TrainConfig
 from abc_core.workspace import Workspace
 
 # Prefect reads its settings when first imported: keep its home inside the workspace, and nothing phones home.
@@ -27,7 +28,6 @@ os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
 os.environ.setdefault("DO_NOT_TRACK", "1")
 
 app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False)
-console = Console()
 app.add_typer(sim_app, name="sim")
 app.add_typer(real_eval_app, name="real-eval")
 app.add_typer(report_app, name="report")
@@ -61,22 +61,17 @@ class Runner(StrEnum):
     dask = "dask"
 
 
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
-
-
 def _check_paths(paths: list[Path], format: Format) -> None:
     from abc_core.formats import detect_format
 
     for p in paths:
         if not p.exists():
-            _fail(f"{p}: no such file or directory")
+            fail(f"{p}: no such file or directory")
         if format is Format.auto:
             try:
                 detect_format(p)
             except ValueError as e:
-                _fail(str(e))
+                fail(str(e))
 
 
 def _options(mapping: Path | None) -> dict:
@@ -85,16 +80,7 @@ def _options(mapping: Path | None) -> dict:
     try:
         return json.loads(mapping.read_text())
     except (OSError, json.JSONDecodeError) as e:
-        _fail(f"{mapping}: cannot read the feature mapping ({e})")
-
-
-def print_table(columns: list[str], rows: list[tuple], title: str | None = None) -> None:
-    table = Table(title=title)
-    for c in columns:
-        table.add_column(c)
-    for r in rows:
-        table.add_row(*[f"{v:.3f}" if isinstance(v, float) else ("" if v is None else str(v)) for v in r])
-    console.print(table)
+        fail(f"{mapping}: cannot read the feature mapping ({e})")
 
 
 FORMAT_OPT = typer.Option(Format.auto, "--format", "-f", help="source format; auto detects it")
@@ -168,9 +154,9 @@ def sql(query: str, csv: Path | None = typer.Option(None, "--csv"), json_: Path 
     try:
         columns, rows = catalog.query(query)
     except ReadOnlyViolation as e:
-        _fail(f"refused: {e}")
+        fail(f"refused: {e}")
     except duckdb.Error as e:
-        _fail(str(e))
+        fail(str(e))
     if csv or parquet or json_:
         import pyarrow as pa
         import pyarrow.csv as pcsv
@@ -192,101 +178,91 @@ def status() -> None:
     from catalog import Catalog
 
     catalog = Catalog(Workspace.from_env().catalog_path)
-    print_table(*catalog.query("SELECT dataset, status, count(*) AS episodes, round(sum(duration_s) / 3600, 3) "
-                               "AS hours FROM episodes GROUP BY ALL ORDER BY ALL"), title="episodes")
-    print_table(*catalog.query("SELECT * FROM hours_by_task"), title="hours by task")
-    print_table(*catalog.query("SELECT * FROM hours_by_operator"), title="hours by operator")
-    failures = catalog.query("SELECT dataset, episode_id, failed_stage, error FROM episodes WHERE status = 'failed' "
-                             "ORDER BY ALL")
-    if failures[1]:
-        print_table(*failures, title="failures")
+    summary = catalog.status()
+    print_rows(summary["by_status"], title="episodes")
+    print_rows(catalog.view("hours_by_task"), title="hours by task")
+    print_rows(catalog.view("hours_by_operator"), title="hours by operator")
+    if summary["failures"]:
+        print_rows(summary["failures"], title="failures")
+
+
+def _mixture(text: str | None) -> dict[str, float] | None:
+    if not text:
+        return None
+    try:
+        return {k: float(v) for k, v in (part.split("=") for part in text.split(","))}
+    except ValueError:
+        fail(f"--mixture {text!r}: expected name=weight,name=weight")
 
 
 @app.command("train")
+@config_options(TrainConfig)
 def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="datasets to train on (default: all)"),
               where: str | None = typer.Option(None, "--where", help="SQL predicate over usable_episodes"),
               mixture: str | None = typer.Option(None, "--mixture", help='dataset weights, e.g. "a=0.8,b=0.2"'),
               preset: str = typer.Option("tiny", "--preset", help="tiny, S, B, L or xL"),
               conditioning: str = typer.Option("xattn", "--conditioning", help="xattn or adaln"),
-              steps: int = typer.Option(2000, "--steps"), batch_size: int = typer.Option(32, "--batch-size"),
-              cpu_budget_s: float | None = typer.Option(None, "--cpu-budget-s",
-                                                        help="stop sooner after this much CPU time"),
-              lr: float = typer.Option(1e-4, "--lr"), warmup_steps: int = typer.Option(1000, "--warmup-steps"),
-              accumulate: int = typer.Option(1, "--accumulate"),
-              precision: str = typer.Option("auto", "--precision", help="auto, bf16 or fp32"),
-              compile: bool = typer.Option(False, "--compile"),
-              eval_every: int = typer.Option(100, "--eval-every"),
-              checkpoint_every: int = typer.Option(500, "--checkpoint-every"),
               max_prefix: int = typer.Option(7, "--max-prefix", help="training-time RTC prefix 0..N"),
               vision_weights: str | None = typer.Option(None, "--vision-weights", help="DINOv3/CLIP weights file"),
               text_weights: str | None = typer.Option(None, "--text-weights", help="CLIP folder (HF layout)"),
-              workers: int = typer.Option(0, "--workers", "-j", help="DataLoader workers per rank"),
               nproc: int = typer.Option(1, "--nproc", help="DDP processes (torchrun)"),
-              run_name: str | None = typer.Option(None, "--run-name", help="default: derived from the parameters")
-              ) -> None:
+              run_name: str | None = typer.Option(None, "--run-name", help="default: derived from the parameters"),
+              train: TrainConfig = TrainConfig()) -> None:
     """Pretrain ABC-DiT on catalog episodes (the `pretrain` flow); a rerun with the same parameters resumes."""
-    from abc_core.models.policy import HEAD_PRESETS
+    from abc_core.models.policy import preset as model_preset
 
-    if preset not in HEAD_PRESETS:
-        _fail(f"preset {preset!r}: expected one of {', '.join(HEAD_PRESETS)}")
-    if conditioning not in ("xattn", "adaln"):
-        _fail(f"conditioning {conditioning!r}: expected xattn or adaln")
-    weights = None
-    if mixture:
-        try:
-            weights = {k: float(v) for k, v in (part.split("=") for part in mixture.split(","))}
-        except ValueError:
-            _fail(f"--mixture {mixture!r}: expected name=weight,name=weight")
+    weights = _mixture(mixture)
+    try:  # a bad preset or conditioning is refused here, before a flow run starts
+        model_preset(preset, conditioning=conditioning, max_prefix=max_prefix)
+    except ValueError as e:
+        fail(str(e))
     from flows.pretrain import pretrain
 
-    summary = pretrain(dataset or None, where, weights, preset, conditioning, steps, cpu_budget_s=cpu_budget_s,
-                       batch_size=batch_size, lr=lr, warmup_steps=warmup_steps, accumulate=accumulate,
-                       precision=precision, compile=compile, eval_every=eval_every,
-                       checkpoint_every=checkpoint_every, max_prefix=max_prefix, vision_weights=vision_weights,
-                       text_weights=text_weights, workers=workers, nproc=nproc, run_name=run_name)
+    try:
+        summary = pretrain(dataset or None, where, weights, preset, conditioning, max_prefix, vision_weights,
+                           text_weights, nproc, run_name, train=train)
+    except ValueError as e:
+        fail(str(e))
     console.print(summary)
 
 
 @app.command()
+@config_options(FinetuneConfig)
 def finetune(checkpoint: str = typer.Argument(..., help="catalog id of the parent, e.g. run/step_0002000"),
              dataset: list[str] = typer.Option([], "--dataset", "-d"),
              where: str | None = typer.Option(None, "--where", help="SQL predicate over usable_episodes"),
-             steps: int = typer.Option(1000, "--steps"), batch_size: int = typer.Option(32, "--batch-size"),
-             lr: float = typer.Option(1e-5, "--lr"), warmup_steps: int = typer.Option(1000, "--warmup-steps"),
-             eval_every: int = typer.Option(100, "--eval-every"),
-             checkpoint_every: int = typer.Option(500, "--checkpoint-every"),
-             nproc: int = typer.Option(1, "--nproc"), run_name: str | None = typer.Option(None, "--run-name")) -> None:
+             nproc: int = typer.Option(1, "--nproc"), run_name: str | None = typer.Option(None, "--run-name"),
+             train: FinetuneConfig = FinetuneConfig()) -> None:
     """Finetune a checkpoint on SQL-selected episodes (the `finetune` flow); its checkpoints record the parent."""
     from catalog import Catalog
 
     try:
         Catalog(Workspace.from_env().create().catalog_path).checkpoint(checkpoint)
     except KeyError as e:
-        _fail(str(e).strip("'\""))
+        fail(str(e).strip("'\""))
     from flows.finetune import finetune as flow
 
-    console.print(flow(checkpoint, dataset or None, where, steps=steps, batch_size=batch_size, lr=lr,
-                       warmup_steps=warmup_steps, eval_every=eval_every, checkpoint_every=checkpoint_every,
-                       nproc=nproc, run_name=run_name))
+    console.print(flow(checkpoint, dataset or None, where, nproc=nproc, run_name=run_name, train=train))
 
 
 @app.command()
+@config_options(DaggerConfig)
 def dagger(checkpoint: str | None = typer.Argument(None, help="where to start (default: the last round's result)"),
            task: str = typer.Option("bottles:bottles=1", "--task", "-t"),
-           episodes: int = typer.Option(4, "--episodes", "-n"), steps: int = typer.Option(200, "--steps"),
-           batch_size: int = typer.Option(8, "--batch-size"), eval_trials: int = typer.Option(4, "--eval-trials"),
+           episodes: int = typer.Option(4, "--episodes", "-n"), eval_trials: int = typer.Option(4, "--eval-trials"),
            stall_s: float = typer.Option(6.0, "--stall-s", help="the expert takes over after this long without "
                                          "progress"),
-           workers: int = typer.Option(2, "--workers", "-j")) -> None:
+           workers: int = typer.Option(2, "--workers", "-j", help="rollout and trial processes"),
+           train: DaggerConfig = DaggerConfig()) -> None:
     """One DAgger round in simulation (the `dagger-round` flow): rollouts with the expert watching, 80:10:10
     training from the checkpoint, sim scores before and after, all in the catalog."""
     from flows.dagger_round import dagger_round
 
     try:
-        row = dagger_round(checkpoint, task, episodes, steps=steps, batch_size=batch_size, eval_trials=eval_trials,
-                           stall_s=stall_s, workers=workers)
+        row = dagger_round(checkpoint, task, episodes, eval_trials=eval_trials, stall_s=stall_s, workers=workers,
+                           train=train)
     except (KeyError, ValueError) as e:
-        _fail(str(e).strip("'\""))
+        fail(str(e).strip("'\""))
     console.print(row)
 
 
@@ -320,11 +296,8 @@ def demo(episodes: int = typer.Option(24, "--episodes", help="expert demonstrati
     from catalog import Catalog
 
     catalog = Catalog(ws.catalog_path)
-    print_table(*catalog.query("SELECT checkpoint_id, task, mode, trials, round(progress, 3) AS progress, "
-                               "round(strict_success, 3) AS strict_success FROM checkpoint_scores ORDER BY ALL"),
-                title="scores")
-    print_table(*catalog.query("SELECT trial_id, status FROM trials WHERE mode = 'real' ORDER BY trial_id"),
-                title="real-robot queue (abc real-eval next)")
+    print_rows(catalog.scores(), title="scores")
+    print_rows(catalog.real_trials(), title="real-robot queue (abc real-eval next)")
     console.print(f"\nworkspace: {ws.root}\ncatalog:   {ws.catalog_path}\nreport:    {result['report']}\n"
                   f"videos:    {result['videos']}\n"
                   'try:       abc sql "SELECT * FROM checkpoint_lineage"   ·   abc serve   ·   abc real-eval next')

@@ -1,4 +1,5 @@
-"""The `Episode` every reader yields: 14-D state and action on the 30 Hz clock, frames per camera role."""
+"""The `Episode` every reader yields: 14-D state and action on the 30 Hz clock, frames per camera role; and the
+one place that names an episode's folder (`episode_<id>`, in every format and in the training cache)."""
 
 from __future__ import annotations
 
@@ -6,10 +7,33 @@ import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import datetime
+from pathlib import Path
 
 import numpy as np
 
 from abc_core import layout
+
+FOLDER_PREFIX = "episode_"
+FOLDER_GLOB = FOLDER_PREFIX + "*"  #: matches every episode folder in a dataset's (or task's) folder
+
+
+def episode_name(episode_id: str) -> str:
+    """The name of an episode's folder, and how errors name the episode."""
+    return f"{FOLDER_PREFIX}{episode_id}"
+
+
+def episode_folder(parent: str | Path, episode_id: str) -> Path:
+    return Path(parent) / episode_name(episode_id)
+
+
+def is_episode_folder(name: str) -> bool:
+    return name.startswith(FOLDER_PREFIX)
+
+
+def episode_id_of(name: str) -> str:
+    """The episode id in a folder's (or file's) name: "episode_0042" -> "0042"; a name without the prefix is
+    the id itself."""
+    return name.removeprefix(FOLDER_PREFIX)
 
 
 class EpisodeError(Exception):
@@ -61,7 +85,7 @@ class Episode:
 
     @property
     def name(self) -> str:
-        return f"episode_{self.episode_id}"
+        return episode_name(self.episode_id)
 
     def validate(self) -> Episode:
         """Raise `EpisodeError` unless states, actions, cameras and subtasks fit the ABC layout."""

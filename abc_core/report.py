@@ -1,4 +1,5 @@
-"""The workspace at a glance: one HTML page with its PNGs, drawn from the catalog. Hours of data by task,
+"""The workspace at a glance: one HTML page with its PNGs, drawn from the catalog's rows (`workspace_summary`).
+Hours of data by task,
 category and operator; every run's loss curves; scores per checkpoint and task; the sim↔real scatter; DAgger
 rounds; links to the rollout videos. Every file is written to a temporary name, then renamed, the page last."""
 
@@ -69,9 +70,7 @@ def _hours_png(groups: dict[str, list[dict]], path: Path) -> str | None:
     return save_png(fig, path).name
 
 
-def _curves_png(catalog, runs: list[dict], path: Path) -> str | None:
-    metrics = catalog.rows("SELECT run_id, step, name, value FROM train_metrics WHERE name IN "
-                           "('train_loss', 'val_loss', 'val_action_error') ORDER BY run_id, step")
+def _curves_png(metrics: list[dict], runs: list[dict], path: Path) -> str | None:
     if not metrics:
         return None
     plt = pyplot()
@@ -131,43 +130,18 @@ def _dagger_png(rounds: list[dict], path: Path) -> str | None:
     return save_png(fig, path).name
 
 
-def gather(catalog) -> dict:
-    """Everything the page shows, as rows."""
-    return {
-        "totals": catalog.rows(
-            "SELECT count(*) AS episodes, coalesce(sum(duration_s), 0) / 3600 AS hours, count(DISTINCT task) AS "
-            "tasks, count(DISTINCT operator_id) AS operators FROM usable_episodes")[0]
-        | catalog.rows("SELECT count(*) AS failed FROM episodes WHERE status = 'failed'")[0],
-        "by_task": catalog.rows("SELECT task, category, episodes, hours FROM hours_by_task"),
-        "by_category": catalog.rows("SELECT category, tasks, episodes, hours FROM hours_by_category"),
-        "by_operator": catalog.rows("SELECT operator_id, episodes, hours FROM hours_by_operator"),
-        "runs": catalog.rows(
-            "SELECT r.run_id, r.kind, r.parent, r.status, max(c.step) AS last_step, count(c.path) AS kept, "
-            "r.started_at FROM runs r LEFT JOIN checkpoints c USING (run_id) GROUP BY ALL ORDER BY r.started_at"),
-        "scores": catalog.rows("SELECT checkpoint_id, task, mode, trials, strict_success, progress, duration_s "
-                               "FROM checkpoint_scores ORDER BY checkpoint_id, task, mode"),
-        "queue": catalog.rows("SELECT checkpoint_id, task, count(*) AS queued FROM trials WHERE mode = 'real' "
-                              "AND status = 'queued' GROUP BY ALL ORDER BY ALL"),
-        "rounds": catalog.rows("SELECT round_id, round, task, parent_checkpoint, new_checkpoint, episodes, "
-                               "intervention_ratio, sim_before, sim_after FROM dagger_rounds ORDER BY created_at"),
-        "videos": catalog.rows("SELECT trial_id, video, score, max_score FROM trials WHERE video IS NOT NULL "
-                               "ORDER BY scored_at DESC NULLS LAST, trial_id LIMIT 12"),
-    }
-
-
-def write_report(catalog, out_dir: Path, workspace: str = "") -> Path:
-    """`out_dir/index.html` and its PNGs; returns the page's path."""
+def write_report(data: dict, out_dir: Path, workspace: str = "") -> Path:
+    """`out_dir/index.html` and its PNGs from the catalog's `workspace_summary()`; returns the page's path."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    data = gather(catalog)
     pngs = {
         "hours": _hours_png({"task": data["by_task"], "category": data["by_category"],
                              "operator_id": data["by_operator"]}, out_dir / "hours.png"),
-        "curves": _curves_png(catalog, data["runs"], out_dir / "loss_curves.png"),
+        "curves": _curves_png(data["metrics"], data["runs"], out_dir / "loss_curves.png"),
         "scores": _scores_png(data["scores"], out_dir / "scores.png"),
         "dagger": _dagger_png(data["rounds"], out_dir / "dagger.png"),
     }
-    evaluation = eval_report(catalog, out_dir)
+    evaluation = eval_report(data["checkpoints"], out_dir)
     real = any(r["real_progress"] is not None for r in evaluation["rows"])
 
     def image(key: str, alt: str) -> str:

@@ -34,6 +34,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as home:
         use_workspace(Path(home))
         from abc_core.sim.demos import generate
+        from abc_core.train import DaggerConfig, TrainConfig
         from flows.dagger_round import dagger_round
         from flows.prepare_data import prepare_data
         from flows.pretrain import pretrain
@@ -41,12 +42,14 @@ def main() -> None:
         demos = Path(home) / "demos"
         generate("bottles", args.demos, demos, operators=3, image_size=224, task_options={"bottles": 1})
         prepare_data([str(demos)], "recorder", "sim-bottles", category="pick-and-place", val_fraction=0.25)
-        base = pretrain(datasets=["sim-bottles"], steps=args.pretrain_steps, batch_size=8, warmup_steps=10,
-                        eval_every=args.pretrain_steps, checkpoint_every=args.pretrain_steps, run_name="bench-base")
+        base = pretrain(datasets=["sim-bottles"], run_name="bench-base", train=TrainConfig(
+            steps=args.pretrain_steps, batch_size=8, warmup_steps=10, eval_every=args.pretrain_steps,
+            checkpoint_every=args.pretrain_steps))
         rounds, start = [], base["last"]
         for _ in range(2):
-            row = dagger_round(start, episodes=args.episodes, steps=args.steps, batch_size=8, warmup_steps=5,
-                               eval_trials=args.eval_trials, eval_seconds=args.eval_seconds)
+            row = dagger_round(start, episodes=args.episodes, eval_trials=args.eval_trials,
+                               eval_seconds=args.eval_seconds,
+                               train=DaggerConfig(steps=args.steps, batch_size=8, warmup_steps=5))
             rounds.append(row)
             start = row["new_checkpoint"]
     table = Table(title=f"DAgger rounds on this CPU ({args.episodes} rollouts, {args.steps} training steps each)")

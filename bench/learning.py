@@ -102,6 +102,7 @@ def main() -> None:
         home = args.home or Path(tmp)
         use_workspace(home)
         from abc_core.sim.demos import generate
+        from abc_core.train import TrainConfig
         from abc_core.workspace import Workspace
         from catalog import Catalog
         from flows.prepare_data import prepare_data
@@ -117,9 +118,9 @@ def main() -> None:
         prepare_data([str(demos)], "recorder", "sim-bottles1", category="pick-and-place", val_fraction=0.1)
         stages["data pipeline"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        run = pretrain(datasets=["sim-bottles1"], steps=1_000_000, cpu_budget_s=budget_s,
-                       batch_size=args.batch_size, lr=args.lr, warmup_steps=200, eval_every=250,
-                       checkpoint_every=250, keep_best=1000, run_name="learning")
+        run = pretrain(datasets=["sim-bottles1"], run_name="learning", train=TrainConfig(
+            steps=1_000_000, cpu_budget_s=budget_s, batch_size=args.batch_size, lr=args.lr, warmup_steps=200,
+            eval_every=250, checkpoint_every=250, keep_best=1000))
         stages["training"] = time.perf_counter() - t0
         catalog = Catalog(Workspace.from_env().catalog_path)
         chosen = budget_checkpoints(catalog, run["run_id"], budget_s)

@@ -39,8 +39,8 @@ from rich.table import Table
 
 from abc_core import layout
 from abc_core.episode import Episode, EpisodeError
-from abc_core.video.cache import VIDEO, write_episode
-from abc_core.video.encode import X264_PARAMS, EncoderSettings, encode_video, verify_cache_video
+from abc_core.video.cache import VIDEO, verify_cache_video, write_episode
+from abc_core.video.encode import X264_PARAMS, EncoderSettings, encode_video
 from bench.machine import machine_load
 from catalog import Catalog
 

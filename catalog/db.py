@@ -17,6 +17,8 @@ from pathlib import Path
 import duckdb
 
 MIGRATIONS = Path(__file__).parent / "migrations"
+VIEWS = ("hours_by_task", "hours_by_category", "hours_by_operator", "annotated_hours", "usable_episodes",
+         "checkpoint_scores", "checkpoint_lineage")
 # DuckDB refuses a read-only and a read-write connection to one file in the same process, and threads of one
 # process (Prefect's thread pool) would otherwise meet that way: connections of this process take turns.
 _PROCESS_LOCK = threading.RLock()
@@ -257,6 +259,32 @@ class Catalog:
             " ORDER BY dataset, episode_id"
         return self.rows(sql, params)
 
+    def episode_sources(self, dataset: str) -> dict[str, str]:
+        """Episode id -> source URI of a dataset's indexed episodes."""
+        rows = self.rows("SELECT episode_id, source_uri FROM episodes WHERE dataset = ? AND status = 'indexed'",
+                         [dataset])
+        return {r["episode_id"]: r["source_uri"] for r in rows}
+
+    def status(self, datasets: Sequence[str] | None = None) -> dict[str, list[dict]]:
+        """Episodes and hours by dataset and status, usable hours by dataset and task, and every failure with its
+        stage and reason; of `datasets`, or of all."""
+        where, params = ("", []) if datasets is None else \
+            ("WHERE dataset IN (SELECT unnest(?::VARCHAR[]))", [list(datasets)])
+        failed = f"{where} {'AND' if where else 'WHERE'} status = 'failed'"
+        return {
+            "by_status": self.rows(f"SELECT dataset, status, count(*) AS episodes, round(sum(duration_s) / 3600, 4) "
+                                   f"AS hours FROM episodes {where} GROUP BY ALL ORDER BY ALL", params),
+            "by_task": self.rows(f"SELECT dataset, task, category, count(*) AS episodes, round(sum(duration_s) / 3600,"
+                                 f" 4) AS hours FROM usable_episodes {where} GROUP BY ALL ORDER BY ALL", params),
+            "failures": self.rows(f"SELECT dataset, episode_id, failed_stage, error FROM episodes {failed} "
+                                  f"ORDER BY ALL", params)}
+
+    def view(self, name: str) -> list[dict]:
+        """The rows of one of the catalog's named views (`VIEWS`)."""
+        if name not in VIEWS:
+            raise KeyError(f"no view {name!r}; the catalog's views: {', '.join(VIEWS)}")
+        return self.rows(f"SELECT * FROM {name}")
+
     def select_episodes(self, where: str | None = None, *, datasets: Sequence[str] | None = None,
                         split: str | None = None) -> list[dict]:
         """Indexed episodes matching a SQL predicate over `usable_episodes` (columns of `episodes` plus `category`),
@@ -320,6 +348,18 @@ class Catalog:
             raise KeyError(f"no checkpoint {checkpoint_id!r} in the catalog")
         return rows[0]
 
+    def kept_checkpoints(self) -> dict[str, str]:
+        """Checkpoint id -> folder of every checkpoint whose files are kept, oldest first."""
+        rows = self.rows("SELECT checkpoint_id, path FROM checkpoints WHERE path IS NOT NULL ORDER BY created_at")
+        return {r["checkpoint_id"]: r["path"] for r in rows}
+
+    def run_checkpoints(self, run_id: str) -> list[dict]:
+        """A run's checkpoints by step: whether each is kept, and its metrics (rounded)."""
+        rows = self.rows("SELECT checkpoint_id, step, path IS NOT NULL AS kept, metrics FROM checkpoints "
+                         "WHERE run_id = ? ORDER BY step", [run_id])
+        return [{"checkpoint": r["checkpoint_id"], "step": r["step"], "kept": r["kept"],
+                 **{k: round(v, 4) for k, v in json.loads(r["metrics"] or "{}").items()}} for r in rows]
+
     # -- evaluation -----------------------------------------------------------------------------------------------
     def record_trial(self, trial: dict, items: dict[str, int], max_points: dict[str, int]) -> None:
         """A finished trial (sim): the row and its rubric breakdown, replacing an earlier record of the same id."""
@@ -337,6 +377,60 @@ class Catalog:
         rows = self.rows(f"SELECT checkpoint_id, seed FROM trials WHERE mode = 'sim' AND task = ? AND status = 'scored'"
                          f" AND checkpoint_id IN ({', '.join('?' * len(checkpoint_ids))})", [task, *checkpoint_ids])
         return {(r["checkpoint_id"], r["seed"]) for r in rows}
+
+    def scores(self, checkpoint_ids: Sequence[str] | None = None) -> list[dict]:
+        """Trials, strict success and progress per checkpoint, task and mode (of `checkpoint_ids`, or all)."""
+        where, params = ("WHERE checkpoint_id IN (SELECT unnest(?::VARCHAR[]))", [list(checkpoint_ids)]) \
+            if checkpoint_ids is not None else ("", [])
+        return self.rows(f"SELECT checkpoint_id, task, mode, trials, round(strict_success, 3) AS strict_success, "
+                         f"round(progress, 3) AS progress FROM checkpoint_scores {where} ORDER BY ALL", params)
+
+    def checkpoint_table(self, task: str | None = None) -> list[dict]:
+        """One row per (checkpoint, task): sim and real strict success, progress and trials, and the checkpoint's
+        metrics (JSON) at its step."""
+        where, params = ("WHERE s.task = ?", [task]) if task else ("", [])
+        return self.rows(f"""
+            SELECT s.checkpoint_id, s.task,
+                   max(s.strict_success) FILTER (WHERE s.mode = 'sim') AS sim_success,
+                   max(s.progress) FILTER (WHERE s.mode = 'sim') AS sim_progress,
+                   max(s.trials) FILTER (WHERE s.mode = 'sim') AS sim_trials,
+                   max(s.strict_success) FILTER (WHERE s.mode = 'real') AS real_success,
+                   max(s.progress) FILTER (WHERE s.mode = 'real') AS real_progress,
+                   max(s.trials) FILTER (WHERE s.mode = 'real') AS real_trials,
+                   any_value(c.metrics) AS metrics
+            FROM checkpoint_scores s LEFT JOIN checkpoints c USING (checkpoint_id) {where}
+            GROUP BY ALL ORDER BY ALL""", params)
+
+    def workspace_summary(self) -> dict:
+        """Everything the workspace report shows, as rows."""
+        return {
+            "totals": self.rows(
+                "SELECT count(*) AS episodes, coalesce(sum(duration_s), 0) / 3600 AS hours, count(DISTINCT task) AS "
+                "tasks, count(DISTINCT operator_id) AS operators FROM usable_episodes")[0]
+            | self.rows("SELECT count(*) AS failed FROM episodes WHERE status = 'failed'")[0],
+            "by_task": self.rows("SELECT task, category, episodes, hours FROM hours_by_task"),
+            "by_category": self.rows("SELECT category, tasks, episodes, hours FROM hours_by_category"),
+            "by_operator": self.rows("SELECT operator_id, episodes, hours FROM hours_by_operator"),
+            "runs": self.rows(
+                "SELECT r.run_id, r.kind, r.parent, r.status, max(c.step) AS last_step, count(c.path) AS kept, "
+                "r.started_at FROM runs r LEFT JOIN checkpoints c USING (run_id) GROUP BY ALL ORDER BY r.started_at"),
+            "metrics": self.rows("SELECT run_id, step, name, value FROM train_metrics WHERE name IN "
+                                 "('train_loss', 'val_loss', 'val_action_error') ORDER BY run_id, step"),
+            "scores": self.rows("SELECT checkpoint_id, task, mode, trials, strict_success, progress, duration_s "
+                                "FROM checkpoint_scores ORDER BY checkpoint_id, task, mode"),
+            "checkpoints": self.checkpoint_table(),
+            "queue": self.rows("SELECT checkpoint_id, task, count(*) AS queued FROM trials WHERE mode = 'real' "
+                               "AND status = 'queued' GROUP BY ALL ORDER BY ALL"),
+            "rounds": self.rows("SELECT round_id, round, task, parent_checkpoint, new_checkpoint, episodes, "
+                                "intervention_ratio, sim_before, sim_after FROM dagger_rounds ORDER BY created_at"),
+            "videos": self.rows("SELECT trial_id, video, score, max_score FROM trials WHERE video IS NOT NULL "
+                                "ORDER BY scored_at DESC NULLS LAST, trial_id LIMIT 12"),
+        }
+
+    def real_trials(self, status: str | None = None) -> list[dict]:
+        where, params = ("AND status = ?", [status]) if status else ("", [])
+        return self.rows(f"SELECT trial_id, status, score, max_score, operator, scored_at FROM trials "
+                         f"WHERE mode = 'real' {where} ORDER BY queued_at, trial_id", params)
 
     def queue_real_trials(self, checkpoint_id: str, task: str, trials: int, items: dict[str, int],
                           time_limit_s: float, config: dict | None = None) -> list[str]:
@@ -390,6 +484,17 @@ class Catalog:
         return {"trial_id": trial_id, "score": score, "max_score": total, "strict_success": score == total}
 
     # -- DAgger ---------------------------------------------------------------------------------------------------
+    def last_round_checkpoint(self, task: str) -> str | None:
+        """The checkpoint the newest DAgger round on `task` made, if any."""
+        rows = self.rows("SELECT new_checkpoint FROM dagger_rounds WHERE task = ? ORDER BY round DESC LIMIT 1",
+                         [task])
+        return rows[0]["new_checkpoint"] if rows else None
+
+    def round_with_tag(self, tag: str) -> int | None:
+        """The number of the round whose id ends in `tag` (its parameters' digest), if it was recorded."""
+        rows = self.rows("SELECT round FROM dagger_rounds WHERE round_id LIKE ?", [f"%-{tag}"])
+        return rows[0]["round"] if rows else None
+
     def next_round(self, task: str) -> int:
         return self.rows("SELECT coalesce(max(round), 0) + 1 AS n FROM dagger_rounds WHERE task = ?", [task])[0]["n"]
 

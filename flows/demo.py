@@ -7,9 +7,8 @@ from __future__ import annotations
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
-from abc_core.report import write_report
+from abc_core.train import DaggerConfig, FinetuneConfig, TrainConfig
 from abc_core.workspace import Workspace
-from catalog import Catalog
 from flows.dagger_round import dagger_round
 from flows.finetune import finetune
 from flows.prepare_data import prepare_data
@@ -17,6 +16,7 @@ from flows.pretrain import pretrain
 from flows.real_eval import real_eval_queue
 from flows.sim_eval import sim_eval
 from tasks.sim import demonstrations
+from tasks.summary import workspace_report
 
 TASK = "bottles:bottles=1"
 DATASET = "sim-bottles1"
@@ -31,20 +31,20 @@ def demo(episodes: int = 24, pretrain_steps: int = 600, finetune_steps: int = 10
     raw = ws.data_dir / "sim-demos"
     demonstrations(TASK, episodes, str(raw), workers=workers)
     prepare_data([str(raw)], "recorder", DATASET, category="pick-and-place", val_fraction=0.15, workers=workers)
-    base = pretrain(datasets=[DATASET], steps=pretrain_steps, batch_size=16, lr=3e-4, warmup_steps=50,
-                    eval_every=100, checkpoint_every=pretrain_steps, run_name="demo-pretrain")["last"]
+    base = pretrain(datasets=[DATASET], run_name="demo-pretrain", train=TrainConfig(
+        steps=pretrain_steps, batch_size=16, lr=3e-4, warmup_steps=50, checkpoint_every=pretrain_steps))["last"]
     evaluation = {"trials": trials, "max_seconds": seconds, "workers": workers}  # on the held-out seeds
     sim_eval([base], [TASK], **evaluation)
     queue = real_eval_queue([base], [TASK], trials=real_trials)
-    tuned = finetune(base, datasets=[DATASET], where="operator_id = 'op-careful'", steps=finetune_steps,
-                     batch_size=16, lr=1e-4, warmup_steps=10, eval_every=finetune_steps,
-                     checkpoint_every=finetune_steps, run_name="demo-finetune")["last"]
-    round_ = dagger_round(tuned, TASK, episodes=dagger_episodes, steps=dagger_steps,
-                          batch_size=16, eval_trials=trials, eval_seconds=seconds, previous_datasets=[DATASET],
-                          workers=workers)
+    tuned = finetune(base, datasets=[DATASET], where="operator_id = 'op-careful'", run_name="demo-finetune",
+                     train=FinetuneConfig(steps=finetune_steps, batch_size=16, lr=1e-4, warmup_steps=10,
+                                          eval_every=finetune_steps, checkpoint_every=finetune_steps))["last"]
+    round_ = dagger_round(tuned, TASK, episodes=dagger_episodes, eval_trials=trials, eval_seconds=seconds,
+                          previous_datasets=[DATASET], workers=workers,
+                          train=DaggerConfig(steps=dagger_steps, batch_size=16))
     checkpoints = [base, tuned, round_["new_checkpoint"]]
     scores = sim_eval(checkpoints, [TASK], **evaluation)["scores"]
-    report = write_report(Catalog(ws.catalog_path), ws.report_dir, str(ws.root))
+    report = workspace_report(str(ws.catalog_path), str(ws.report_dir), str(ws.root))
     lines = [f"| {s['checkpoint_id']} | {s['trials']} | {s['progress']:.0%} | {s['strict_success']:.0%} |"
              for s in scores]
     create_markdown_artifact(key="demo", description="the demo's checkpoints and where to look", markdown="\n".join(

@@ -6,7 +6,7 @@ from prefect import flow, get_run_logger
 
 from abc_core.workspace import Workspace
 from catalog import Catalog
-from flows.progress import track
+from tasks.fanout import fan_out
 from tasks.index import index_episode, norm_stats, record_indexed
 
 
@@ -17,11 +17,11 @@ def index(dataset: str | None = None, samples: int = 8) -> dict:
     catalog = Catalog(ws.catalog_path)
     rows = [r for r in catalog.episodes(dataset, ["encoded", "failed"])
             if r["status"] == "encoded" or r["failed_stage"] == "index"]
-    futures = [index_episode.submit(str(catalog.path), r["dataset"], r["episode_id"], r["cache_uri"],
-                                    r["source_uri"], r["source_format"], r["num_steps"], samples) for r in rows]
+    jobs = [(str(catalog.path), r["dataset"], r["episode_id"], r["cache_uri"], r["source_uri"], r["source_format"],
+             r["num_steps"], samples) for r in rows]
     indexed: dict[str, list[str]] = {}
     failed = 0
-    for res in track(futures, "index"):
+    for res in fan_out(index_episode, jobs, "index"):
         if res["status"] == "indexed":
             indexed.setdefault(res["dataset"], []).append(res["episode_id"])
         else:

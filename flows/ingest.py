@@ -11,7 +11,7 @@ from abc_core.formats import detect_format, get_format
 from abc_core.formats.source import source_uri
 from abc_core.workspace import Workspace
 from catalog import Catalog
-from flows.progress import track
+from tasks.fanout import fan_out
 from tasks.ingest import discover_episodes, ingest_episode
 
 
@@ -37,8 +37,8 @@ def ingest(path: str, format: str = "auto", dataset: str | None = None, task: st
     done = {r["source_uri"] for r in catalog.episodes(dataset) if r["status"] != "failed"}
     todo = [u for u in uris if u not in done]
     logger.info("%s: %d %s episodes found, %d already ingested", dataset, len(uris), format, len(uris) - len(todo))
-    futures = [ingest_episode.submit(str(catalog.path), dataset, format, u, options, task, category) for u in todo]
-    results = list(track(futures, f"ingest {dataset}"))
+    results = fan_out(ingest_episode, [(str(catalog.path), dataset, format, u, options, task, category)
+                                       for u in todo], f"ingest {dataset}")
     failed = [r for r in results if r["status"] == "failed"]
     for r in failed:
         logger.warning("failed: %s", r["error"])

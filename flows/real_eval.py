@@ -12,8 +12,7 @@ from prefect.artifacts import create_table_artifact
 from prefect.flow_runs import pause_flow_run
 from pydantic import Field, create_model
 
-from abc_core.eval.sim import parse_task, rubric_template
-from abc_core.sim.tasks import make_task
+from abc_core.eval.sim import scoring_sheet
 from abc_core.workspace import Workspace
 from catalog import Catalog, ScoreRejected
 
@@ -33,9 +32,7 @@ def real_eval_queue(checkpoints: list[str], tasks: list[str] | None = None, tria
     catalog = Catalog(Workspace.from_env().create().catalog_path)
     queued = []
     for task_spec in tasks or ["bottles"]:
-        name, options = parse_task(task_spec)
-        items = rubric_template(name, **options)
-        limit = make_task(name, **options).time_limit_s
+        items, limit = scoring_sheet(task_spec)
         for checkpoint_id in checkpoints:
             queued += catalog.queue_real_trials(checkpoint_id, task_spec, trials, items, limit)
     logger.info("queued %d real trials", len(queued))

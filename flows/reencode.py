@@ -7,8 +7,7 @@ from prefect import flow, get_run_logger
 from abc_core.video.storage import join_uri
 from abc_core.workspace import Workspace
 from catalog import Catalog
-from flows.progress import track
-from flows.runners import task_runner
+from tasks.fanout import fan_out, task_runner
 from tasks.reencode import reencode_episode
 
 
@@ -32,11 +31,10 @@ def reencode(dataset: str | None = None, image_size: int = 224, workers: int = 2
     logger.info("re-encoding %d episodes with %d workers", len(todo), workers)
     # With several episodes at once, one x264 thread each keeps the cores busy without oversubscribing them.
     threads = 1 if workers > 1 else 0
-    futures = [reencode_episode.submit(str(ws.root), r["dataset"], r["episode_id"], r["source_uri"],
-                                       r["source_format"], datasets[r["dataset"]]["options"],
-                                       datasets[r["dataset"]]["val_fraction"], datasets[r["dataset"]]["cache_uri"],
-                                       image_size, threads) for r in todo]
-    results = list(track(futures, "reencode"))
+    jobs = [(str(ws.root), r["dataset"], r["episode_id"], r["source_uri"], r["source_format"],
+             datasets[r["dataset"]]["options"], datasets[r["dataset"]]["val_fraction"],
+             datasets[r["dataset"]]["cache_uri"], image_size, threads) for r in todo]
+    results = fan_out(reencode_episode, jobs, "reencode")
     failed = [r for r in results if r["status"] == "failed"]
     for r in failed:
         logger.warning("failed: %s", r["error"])

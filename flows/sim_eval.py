@@ -5,44 +5,12 @@ the scheduled sweep only fill in what is missing."""
 
 from __future__ import annotations
 
-from prefect import flow, get_run_logger
+from prefect import flow
 
 from abc_core.sim import EVAL_SEED
 from abc_core.workspace import Workspace
 from catalog import Catalog
-from tasks.evaluate import publish_scores, sim_trials
-
-
-def resolve(catalog: Catalog, checkpoints: list[str] | None) -> dict[str, str]:
-    """Catalog checkpoint ids -> folders (default: every kept checkpoint)."""
-    if checkpoints:
-        return {c: catalog.checkpoint(c)["path"] for c in checkpoints}
-    return {r["checkpoint_id"]: r["path"] for r in catalog.rows(
-        "SELECT checkpoint_id, path FROM checkpoints WHERE path IS NOT NULL ORDER BY created_at")}
-
-
-def evaluate(checkpoints: dict[str, str], tasks: list[str], trials: int, seed: int, videos: int, runner: dict,
-             workers: int) -> dict:
-    logger = get_run_logger()
-    ws = Workspace.from_env().create()
-    catalog = Catalog(ws.catalog_path)
-    todo = []
-    for task_spec in tasks:
-        done = catalog.scored_sim_trials(list(checkpoints), task_spec)
-        for checkpoint_id, path in checkpoints.items():
-            if not path:
-                raise ValueError(f"checkpoint {checkpoint_id} was pruned (no files)")
-            for s in range(seed, seed + trials):
-                if (checkpoint_id, s) not in done:
-                    video = None
-                    if s - seed < videos:
-                        video = str(ws.evals_dir / checkpoint_id / task_spec.replace(":", "_") / f"seed_{s}.mp4")
-                    todo.append((checkpoint_id, path, task_spec, s, video))
-    logger.info("%d sim trials to run (%d checkpoints × %d tasks × %d seeds, the rest already scored)",
-                len(todo), len(checkpoints), len(tasks), trials)
-    results = sim_trials(str(ws.catalog_path), todo, runner, workers) if todo else []
-    scores = publish_scores(str(ws.catalog_path), list(checkpoints))
-    return {"trials_run": len(results), "scores": scores, "results": results}
+from tasks.evaluate import evaluate_checkpoints
 
 
 @flow(name="sim-eval")
@@ -52,8 +20,9 @@ def sim_eval(checkpoints: list[str] | None = None, tasks: list[str] | None = Non
     """`checkpoints`: catalog ids (default: all kept); `tasks`: e.g. ["bottles:bottles=1", "mugs"]; trials take
     seeds `seed`.. (default: the evaluation range, which no demonstration or DAgger rollout uses)."""
     catalog = Catalog(Workspace.from_env().create().catalog_path)
+    chosen = {c: catalog.checkpoint(c)["path"] for c in checkpoints} if checkpoints else catalog.kept_checkpoints()
     runner = {"prefix": prefix, "horizon": horizon, "max_seconds": max_seconds, "profile": profile}
-    return evaluate(resolve(catalog, checkpoints), tasks or ["bottles"], trials, seed, videos, runner, workers)
+    return evaluate_checkpoints(chosen, tasks or ["bottles"], trials, seed, videos, runner, workers)
 
 
 @flow(name="sim-eval-sweep")

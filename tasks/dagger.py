@@ -1,33 +1,78 @@
-"""DAgger tasks: one recorded rollout with the expert watching, and the round's training mixture."""
+"""DAgger tasks: the round's plan (number, id, seeds), recorded rollouts with the expert watching, the round's
+training mixture, and the round's record in the catalog."""
 
 from __future__ import annotations
 
+import json
+import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-from prefect import task
+from prefect import get_run_logger, task
 from prefect.cache_policies import NONE
 
 from abc_core.dagger.mixture import round_parts
 from abc_core.dagger.sim import TeleopTrigger, dagger_rollout
 from abc_core.data.dataset import EpisodeRef
+from abc_core.episode import episode_folder
 from abc_core.eval.runner import ChunkingPolicy
 from abc_core.eval.sim import parse_task
 from abc_core.formats.source import source_path
+from abc_core.sim import DAGGER_BLOCK, DAGGER_SEED
 from abc_core.sim.env import make_env
 from abc_core.train.checkpoint import load_checkpoint
+from abc_core.workspace import Workspace
 from catalog import Catalog
-from flows.progress import in_processes
+from tasks.fanout import fan_out
+from tasks.train import digest
+
+
+class Stopwatch:
+    """Wall time per stage, summed over the stage's visits (a round evaluates twice)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
+
+    def rounded(self) -> dict[str, float]:
+        return {k: round(v, 1) for k, v in self.seconds.items()}
+
+
+@task(name="plan-dagger-round", cache_policy=NONE)
+def plan_round(checkpoint: str | None, task_spec: str, episodes: int, seed: int | None, spec: dict) -> dict:
+    """The round's number and id (a rerun with the same parameters finds the same round), where it starts
+    (default: the newest round's result for the task) and its rollouts' seeds (round r: DAgger block r)."""
+    if episodes > DAGGER_BLOCK:
+        raise ValueError(f"{episodes} rollouts in one round: at most {DAGGER_BLOCK} (a round's block of seeds)")
+    catalog = Catalog(Workspace.from_env().catalog_path)
+    if checkpoint is None:
+        checkpoint = catalog.last_round_checkpoint(task_spec)
+        if checkpoint is None:
+            raise ValueError(f"no earlier DAgger round on {task_spec}: name the checkpoint to start from")
+    tag = digest({"checkpoint": checkpoint, "task": task_spec, "episodes": episodes, "seed": seed, **spec})
+    number = catalog.round_with_tag(tag) or catalog.next_round(task_spec)
+    first = DAGGER_SEED + (number - 1) * DAGGER_BLOCK if seed is None else seed
+    round_id = f"dagger-r{number}-{tag}"
+    return {"number": number, "round_id": round_id, "dataset": round_id, "checkpoint": checkpoint,
+            "seeds": list(range(first, first + episodes))}
 
 
 def rollout(checkpoint_path: str, task_spec: str, seed: int, out: str, episode_id: str, image_size: int,
             runner: dict) -> dict:
     """One recorded rollout (runs in a worker process of `rollouts`)."""
-    folder = Path(out) / parse_task(task_spec)[0] / f"episode_{episode_id}"
+    name, options = parse_task(task_spec)
+    folder = episode_folder(Path(out) / name, episode_id)
     if (folder / "episode.json").is_file():  # recorded by an earlier run of this round
         flags = np.load(folder / "interventions.npy")
         return {"episode_id": episode_id, "steps": len(flags), "intervention_steps": int(flags.sum())}
-    name, options = parse_task(task_spec)
     loaded = load_checkpoint(checkpoint_path)
     env = make_env(name, seed, "fast", image_size, **options)
     try:
@@ -45,20 +90,39 @@ def rollout(checkpoint_path: str, task_spec: str, seed: int, out: str, episode_i
 def rollouts(checkpoint_path: str, task_spec: str, seeds: list[int], out: str, round_id: str, image_size: int,
              runner: dict, workers: int) -> list[dict]:
     jobs = [(checkpoint_path, task_spec, s, out, f"{round_id}-seed{s:05d}", image_size, runner) for s in seeds]
-    return in_processes(rollout, jobs, workers, "DAgger rollouts")
+    recorded = fan_out(rollout, jobs, "DAgger rollouts", workers=workers, processes=True)
+    total, teleop = sum(r["steps"] for r in recorded), sum(r["intervention_steps"] for r in recorded)
+    get_run_logger().info("%d rollouts, %d steps, %.0f%% under intervention", len(recorded), total,
+                          100 * teleop / max(1, total))
+    return recorded
 
 
 @task(name="dagger-mixture", cache_policy=NONE)
-def mixture_parts(catalog_path: str, dataset: str, previous_where: str | None,
-                  previous_datasets: list[str] | None) -> dict:
+def mixture_parts(dataset: str, previous_where: str | None, previous_datasets: list[str] | None) -> dict:
     """80:10:10 windows: earlier data (train split), this round's intervention segments, the rest of the round."""
-    catalog = Catalog(Path(catalog_path))
+    catalog = Catalog(Workspace.from_env().catalog_path)
     earlier = previous_datasets or [d for d in catalog.datasets() if d != dataset]  # earlier rounds included
     previous = [EpisodeRef(**r) for r in catalog.select_episodes(previous_where, datasets=earlier, split="train")]
     val = catalog.select_episodes(previous_where, datasets=earlier, split="val")
-    rows = catalog.rows("SELECT episode_id, source_uri FROM episodes WHERE dataset = ? AND status = 'indexed'",
-                        [dataset])
-    flags = {r["episode_id"]: np.load(source_path(r["source_uri"])[0] / "interventions.npy") for r in rows}
-    round_refs = [EpisodeRef(**r) for r in catalog.select_episodes(datasets=[dataset])]
-    parts, weights = round_parts(previous, round_refs, flags)
+    round_rows = catalog.select_episodes(datasets=[dataset])
+    sources = catalog.episode_sources(dataset)
+    flags = {r["episode_id"]: np.load(source_path(sources[r["episode_id"]])[0] / "interventions.npy")
+             for r in round_rows}
+    parts, weights = round_parts(previous, [EpisodeRef(**r) for r in round_rows], flags)
     return {"train": [r.__dict__ for r in parts], "val": val, "weights": weights}
+
+
+@task(name="record-dagger-round", cache_policy=NONE)
+def record_round(plan: dict, task_spec: str, parent: str, new: str, recorded: list[dict], weights: dict,
+                 before: dict, after: dict) -> dict:
+    def progress(result):
+        rows = [r for r in result["scores"] if r["task"] == task_spec and r["mode"] == "sim"]
+        return rows[0]["progress"] if rows else None
+
+    total, teleop = sum(r["steps"] for r in recorded), sum(r["intervention_steps"] for r in recorded)
+    row = {"round_id": plan["round_id"], "round": plan["number"], "task": task_spec, "parent_checkpoint": parent,
+           "new_checkpoint": new, "dataset": plan["dataset"], "episodes": len(recorded), "steps": total,
+           "intervention_steps": teleop, "intervention_ratio": teleop / max(1, total),
+           "mixture": json.dumps(weights), "sim_before": progress(before), "sim_after": progress(after)}
+    Catalog(Workspace.from_env().catalog_path).record_round(row)
+    return row

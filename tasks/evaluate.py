@@ -1,5 +1,5 @@
-"""Evaluation tasks: one sim trial of a checkpoint (recorded in the catalog with its rubric breakdown), and the
-score table as a Prefect artifact."""
+"""Evaluation tasks: sim trials of checkpoints (each recorded in the catalog with its rubric breakdown, none run
+twice), and the score table as a Prefect artifact."""
 
 from __future__ import annotations
 
@@ -12,8 +12,9 @@ from prefect.cache_policies import NONE
 
 from abc_core import layout
 from abc_core.eval.sim import checkpoint_policy, parse_task, rubric_template, run_trial
+from abc_core.workspace import Workspace
 from catalog import Catalog
-from flows.progress import in_processes
+from tasks.fanout import fan_out
 
 
 def sim_trial_id(checkpoint_id: str, task: str, seed: int) -> str:
@@ -46,7 +47,7 @@ def sim_trial(catalog_path: str, checkpoint_id: str, checkpoint_path: str, task_
 def sim_trials(catalog_path: str, todo: list[tuple], runner: dict, workers: int) -> list[dict]:
     """(checkpoint id, path, task, seed, video) jobs across `workers` processes."""
     jobs = [(catalog_path, c, p, t, s, v, runner) for c, p, t, s, v in todo]
-    results = in_processes(sim_trial, jobs, workers, "sim-eval trials")
+    results = fan_out(sim_trial, jobs, "sim-eval trials", workers=workers, processes=True)
     for r in results:
         get_run_logger().info("%s: %d/%d", r["trial_id"], r["score"], r["max_score"])
     return results
@@ -56,9 +57,31 @@ def sim_trials(catalog_path: str, todo: list[tuple], runner: dict, workers: int)
 def publish_scores(catalog_path: str, checkpoint_ids: list[str], key: str = "sim-scores") -> list[dict]:
     if not checkpoint_ids:
         return []
-    rows = Catalog(Path(catalog_path)).rows(
-        f"SELECT checkpoint_id, task, mode, trials, round(strict_success, 3) AS strict_success, "
-        f"round(progress, 3) AS progress FROM checkpoint_scores WHERE checkpoint_id IN "
-        f"({', '.join('?' * len(checkpoint_ids))}) ORDER BY ALL", checkpoint_ids)
+    rows = Catalog(Path(catalog_path)).scores(checkpoint_ids)
     create_table_artifact(key=key, table=rows, description="strict success and progress per checkpoint and task")
     return rows
+
+
+def evaluate_checkpoints(checkpoints: dict[str, str], tasks: list[str], trials: int, seed: int, videos: int,
+                         runner: dict, workers: int) -> dict:
+    """Checkpoints (id -> folder) × tasks × seeds `seed`.. in sim, skipping what is already scored; rollout MP4s
+    of the first `videos` seeds; then the score table."""
+    ws = Workspace.from_env().create()
+    catalog = Catalog(ws.catalog_path)
+    todo = []
+    for task_spec in tasks:
+        done = catalog.scored_sim_trials(list(checkpoints), task_spec)
+        for checkpoint_id, path in checkpoints.items():
+            if not path:
+                raise ValueError(f"checkpoint {checkpoint_id} was pruned (no files)")
+            for s in range(seed, seed + trials):
+                if (checkpoint_id, s) not in done:
+                    video = None
+                    if s - seed < videos:
+                        video = str(ws.evals_dir / checkpoint_id / task_spec.replace(":", "_") / f"seed_{s}.mp4")
+                    todo.append((checkpoint_id, path, task_spec, s, video))
+    get_run_logger().info("%d sim trials to run (%d checkpoints × %d tasks × %d seeds, the rest already scored)",
+                          len(todo), len(checkpoints), len(tasks), trials)
+    results = sim_trials(str(ws.catalog_path), todo, runner, workers) if todo else []
+    scores = publish_scores(str(ws.catalog_path), list(checkpoints))
+    return {"trials_run": len(results), "scores": scores, "results": results}

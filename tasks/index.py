@@ -11,8 +11,7 @@ from prefect.cache_policies import NONE
 
 from abc_core.data.norm import compute_norm_stats
 from abc_core.episode import EpisodeError
-from abc_core.video.cache import NORM_STATS, CacheEpisode
-from abc_core.video.encode import verify_cache_video
+from abc_core.video.cache import NORM_STATS, CacheEpisode, verify_cache_video
 from abc_core.video.reader import verify_index
 from abc_core.video.storage import is_s3, join_uri, write_bytes
 from abc_core.workspace import Workspace

@@ -7,7 +7,7 @@ from pathlib import Path
 from prefect import task
 from prefect.cache_policies import NONE
 
-from abc_core.episode import EpisodeError
+from abc_core.episode import EpisodeError, episode_id_of
 from abc_core.formats import get_format
 from catalog import Catalog
 from catalog.db import EpisodeRow
@@ -26,7 +26,7 @@ def ingest_episode(catalog_path: str, dataset: str, format: str, uri: str, optio
     try:
         ep = fmt.read(uri, **options)
     except EpisodeError as e:
-        episode_id = e.episode.removeprefix("episode_")
+        episode_id = episode_id_of(e.episode)
         catalog.record_failed(dataset, episode_id, uri, format, "ingest", str(e), task=task_name)
         return {"uri": uri, "episode_id": episode_id, "status": "failed", "error": str(e)}
     catalog.record_ingested(EpisodeRow(

@@ -1,4 +1,5 @@
-"""The catalog summary of a data run as Prefect artifacts: episodes by status, hours by task, failures."""
+"""The catalog summary of a data run as Prefect artifacts (episodes by status, hours by task, failures), and the
+workspace report."""
 
 from __future__ import annotations
 
@@ -8,22 +9,22 @@ from prefect import task
 from prefect.artifacts import create_table_artifact
 from prefect.cache_policies import NONE
 
+from abc_core.report import write_report
 from catalog import Catalog
 
 
 @task(name="catalog-summary", cache_policy=NONE)
 def publish_summary(catalog_path: str, datasets: list[str]) -> dict:
-    catalog = Catalog(Path(catalog_path))
-    marks = ", ".join("?" * len(datasets)) or "NULL"
-    by_status = catalog.rows(f"SELECT dataset, status, count(*) AS episodes, round(sum(duration_s) / 3600, 4) AS hours "
-                             f"FROM episodes WHERE dataset IN ({marks}) GROUP BY ALL ORDER BY ALL", datasets)
-    by_task = catalog.rows(f"SELECT dataset, task, category, count(*) AS episodes, round(sum(duration_s) / 3600, 4) "
-                           f"AS hours FROM usable_episodes WHERE dataset IN ({marks}) GROUP BY ALL ORDER BY ALL",
-                           datasets)
-    failures = catalog.rows(f"SELECT dataset, episode_id, failed_stage, error FROM episodes WHERE status = 'failed' "
-                            f"AND dataset IN ({marks}) ORDER BY ALL", datasets)
-    create_table_artifact(key="episodes-by-status", table=by_status, description="episodes by dataset and status")
-    create_table_artifact(key="hours-by-task", table=by_task, description="usable hours by task")
-    if failures:
-        create_table_artifact(key="failed-episodes", table=failures, description="failed episodes and why")
-    return {"by_status": by_status, "failures": len(failures)}
+    status = Catalog(Path(catalog_path)).status(datasets)
+    create_table_artifact(key="episodes-by-status", table=status["by_status"],
+                          description="episodes by dataset and status")
+    create_table_artifact(key="hours-by-task", table=status["by_task"], description="usable hours by task")
+    if status["failures"]:
+        create_table_artifact(key="failed-episodes", table=status["failures"], description="failed episodes and why")
+    return {"by_status": status["by_status"], "failures": len(status["failures"])}
+
+
+@task(name="workspace-report", cache_policy=NONE)
+def workspace_report(catalog_path: str, out_dir: str, workspace: str) -> str:
+    """`abc report`'s page (index.html and its PNGs) in `out_dir`."""
+    return str(write_report(Catalog(Path(catalog_path)).workspace_summary(), Path(out_dir), workspace))

@@ -1,13 +1,19 @@
-"""Training tasks: choose the data in the catalog and write the job, run it (in this process or under torchrun),
-publish the run's curves and checkpoints as artifacts."""
+"""Training tasks: choose the data in the catalog, fix the run's norm stats, run the job (in this process or under
+torchrun) recording it in the catalog, publish the run's curves and checkpoints as artifacts. `run_training` is
+the path every training flow (pretrain, finetune, a DAgger round) ends with.
+
+`python -m tasks.train JOB.json --catalog F` is what torchrun starts on every rank."""
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
+import logging
 import os
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from prefect import get_run_logger, task
@@ -18,51 +24,78 @@ from abc_core.data.dataset import EpisodeRef
 from abc_core.data.norm import compute_norm_stats
 from abc_core.models.policy import PolicyConfig
 from abc_core.train import TrainConfig, TrainJob, train
+from abc_core.train.checkpoint import read_policy_config
 from abc_core.video.cache import CacheEpisode
+from abc_core.workspace import Workspace
 from catalog import Catalog
 
 
+def digest(spec: dict) -> str:
+    """A short stable hash of a set of parameters, so a rerun with the same ones finds the same run."""
+    return hashlib.sha1(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
 def run_id_for(kind: str, preset: str, conditioning: str, spec: dict) -> str:
-    """A stable name for a set of parameters, so a rerun of the same flow resumes the same run."""
-    digest = hashlib.sha1(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()[:8]
-    return f"{kind}-{preset}-{conditioning}-{digest}"
+    return f"{kind}-{preset}-{conditioning}-{digest(spec)}"
+
+
+@dataclass(frozen=True)
+class Parent:
+    """The checkpoint a run continues: its catalog id, folder and policy config."""
+
+    checkpoint_id: str
+    path: str
+    policy: PolicyConfig
+
+
+def parent_checkpoint(checkpoint_id: str) -> Parent:
+    row = Catalog(Workspace.from_env().catalog_path).checkpoint(checkpoint_id)
+    if not row["path"]:
+        raise ValueError(f"checkpoint {checkpoint_id} was pruned: its files are gone")
+    return Parent(checkpoint_id, row["path"], read_policy_config(row["path"]))
 
 
 @task(name="select-training-data", cache_policy=NONE)
-def select_training_data(catalog_path: str, run_dir: str, where: str | None, datasets: list[str] | None,
-                         mixture: dict[str, float] | None, norm_stats: str | None = None) -> dict:
-    """The indexed train and val episodes matching the selection, and the run's norm stats: over the train
-    episodes, or a copy of `norm_stats` (a finetune keeps its parent's normalization)."""
-    catalog = Catalog(Path(catalog_path))
+def select_training_data(where: str | None, datasets: list[str] | None,
+                         mixture: dict[str, float] | None) -> dict:
+    """The indexed train and val episodes matching the selection (a mixture's datasets included)."""
+    catalog = Catalog(Workspace.from_env().catalog_path)
     names = list(datasets or []) + [d for d in (mixture or {}) if d not in (datasets or [])]
     train_rows = catalog.select_episodes(where, datasets=names or None, split="train")
     val_rows = catalog.select_episodes(where, datasets=names or None, split="val")
     if not train_rows:
         raise ValueError(f"no indexed training episodes match where={where!r} datasets={names or 'all'}")
-    norm_path = Path(run_dir) / "norm_stats.json"
-    if not norm_path.is_file():  # fixed for the run: a resumed run keeps the stats it started with
-        if norm_stats:
-            text = Path(norm_stats).read_text()
+    get_run_logger().info("%d train and %d val episodes", len(train_rows), len(val_rows))
+    return {"train": train_rows, "val": val_rows}
+
+
+@task(name="norm-stats", cache_policy=NONE)
+def run_norm_stats(run_dir: str, train_rows: list[dict], parent_path: str | None) -> str:
+    """The run's norm_stats.json: over its train episodes, or its parent's (a continued policy keeps its
+    normalization). Fixed for the run: a resumed run keeps the stats it started with."""
+    path = Path(run_dir) / "norm_stats.json"
+    if not path.is_file():
+        if parent_path:
+            text = (Path(parent_path) / "norm_stats.json").read_text()
         else:
             text = json.dumps(compute_norm_stats(CacheEpisode(r["cache_uri"]).states_actions()
                                                  for r in train_rows).to_json())
-        norm_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = norm_path.with_suffix(".tmp")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
         tmp.write_text(text)
-        tmp.replace(norm_path)
-    get_run_logger().info("%d train and %d val episodes", len(train_rows), len(val_rows))
-    return {"train": train_rows, "val": val_rows, "norm_stats": str(norm_path)}
+        tmp.replace(path)
+    return str(path)
 
 
 @task(name="train-policy", cache_policy=NONE)
-def train_policy(job_json: dict, nproc: int = 1) -> dict:
+def train_policy(job_json: dict, catalog_path: str, nproc: int = 1) -> dict:
     """Run the job here, or with `nproc` > 1 under torchrun (DDP); either way a rerun resumes it."""
     job = TrainJob.from_json(job_json)
     if nproc <= 1:
-        return train(job, progress=True)
+        return train(job, progress=True, recorder=Catalog(Path(catalog_path)))
     spec = job.save(Path(job.run_dir) / "job.json")
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(nproc),
-               "-m", "abc_core.train", str(spec), "--no-progress"]
+               "-m", "tasks.train", str(spec), "--catalog", catalog_path]
     get_run_logger().info("launching %s", " ".join(command))
     out = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     if out.returncode != 0:
@@ -71,12 +104,8 @@ def train_policy(job_json: dict, nproc: int = 1) -> dict:
 
 
 @task(name="publish-run", cache_policy=NONE)
-def publish_run(catalog_path: str, run_id: str, run_dir: str) -> list[dict]:
-    catalog = Catalog(Path(catalog_path))
-    rows = catalog.rows("SELECT checkpoint_id, step, path IS NOT NULL AS kept, metrics FROM checkpoints "
-                        "WHERE run_id = ? ORDER BY step", [run_id])
-    table = [{"checkpoint": r["checkpoint_id"], "step": r["step"], "kept": r["kept"],
-              **{k: round(v, 4) for k, v in json.loads(r["metrics"] or "{}").items()}} for r in rows]
+def publish_run(run_id: str, run_dir: str) -> list[dict]:
+    table = Catalog(Workspace.from_env().catalog_path).run_checkpoints(run_id)
     key = "".join(c if c.isalnum() else "-" for c in run_id.lower())
     create_table_artifact(key=f"checkpoints-{key}", table=table, description=f"checkpoints of {run_id}")
     curves = Path(run_dir) / "loss_curves.png"
@@ -86,11 +115,34 @@ def publish_run(catalog_path: str, run_id: str, run_dir: str) -> list[dict]:
     return table
 
 
-def make_job(run_id: str, run_dir: str, policy: PolicyConfig, train_config: TrainConfig, data: dict,
-             catalog_path: str, kind: str, mixture: dict | None, selection: dict, parent: str | None = None,
-             init_from: str | None = None) -> dict:
-    refs = lambda rows: [EpisodeRef(**r) for r in rows]  # noqa: E731
-    return TrainJob(run_id=run_id, run_dir=run_dir, policy=policy, train=train_config,
-                    train_episodes=refs(data["train"]), val_episodes=refs(data["val"]),
-                    norm_stats=data["norm_stats"], catalog=catalog_path, kind=kind, parent=parent,
-                    init_from=init_from, mixture=mixture, selection=selection).to_json()
+def run_training(kind: str, run_id: str, policy: PolicyConfig, config: TrainConfig, data: dict, *,
+                 mixture: dict[str, float] | None, selection: dict, parent: Parent | None = None,
+                 nproc: int = 1) -> dict:
+    """Norm stats, the job, training, the artifacts: a run of `policy` on `data` ({"train", "val"} episode rows),
+    from scratch or continuing `parent`."""
+    ws = Workspace.from_env().create()
+    run_dir = str(ws.runs_dir / run_id)
+    norm_stats = run_norm_stats(run_dir, data["train"], parent.path if parent else None)
+    job = TrainJob(run_id=run_id, run_dir=run_dir, policy=policy, train=config,
+                   train_episodes=[EpisodeRef(**r) for r in data["train"]],
+                   val_episodes=[EpisodeRef(**r) for r in data["val"]], norm_stats=norm_stats, kind=kind,
+                   parent=parent.checkpoint_id if parent else None, init_from=parent.path if parent else None,
+                   mixture=mixture, selection=selection)
+    summary = train_policy(job.to_json(), str(ws.catalog_path), nproc)
+    publish_run(run_id, run_dir)
+    return summary
+
+
+def main() -> None:
+    """One rank of a torchrun launch: the job, recorded in the catalog by rank 0."""
+    parser = argparse.ArgumentParser(description="run one rank of a training job, recording it in the catalog")
+    parser.add_argument("job", help="a TrainJob JSON file")
+    parser.add_argument("--catalog", required=True, help="the catalog file")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    summary = train(TrainJob.load(args.job), progress=False, recorder=Catalog(Path(args.catalog)))
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

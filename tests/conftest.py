@@ -36,3 +36,13 @@ def workspace(tmp_path, monkeypatch):
     home = tmp_path / "abc_home"
     monkeypatch.setenv("ABC_HOME", str(home))
     return Workspace(home).create()
+
+
+def settle(task, station, seconds: float = 1.0, action=None) -> None:
+    """Step a sim task's station for `seconds` holding `action` (default: the arms at home), latching the task's
+    events after every step as the env does."""
+    from abc_core.sim.station import HOME
+
+    for _ in range(int(seconds * 30)):
+        station.step(HOME if action is None else action)
+        task.observe(station)

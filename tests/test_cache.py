@@ -10,7 +10,7 @@ import pytest
 from abc_core.data.norm import NormStats, compute_norm_stats
 from abc_core.episode import Episode, EpisodeError
 from abc_core.video import cache
-from abc_core.video.encode import verify_cache_video
+from abc_core.video.cache import verify_cache_video
 from abc_core.video.frame_index import FrameIndex
 from abc_core.video.letterbox import letterbox
 from abc_core.video.reader import FrameReader, verify_index

@@ -112,12 +112,12 @@ def test_the_round_mixture_is_80_10_10_within_2_percent(tmp_path):
     stream = iter(BatchStream(sizes, w, 100, 0, seed=3, rank=0, world=1))
     picks = np.concatenate([next(stream) for _ in range(100)])  # 10,000 samples
     bounds = np.cumsum([0, *sizes])
-    names = sorted({p.dataset for p in parts})  # datasets() orders the parts by name
+    names = sorted({p.part for p in parts})  # datasets() orders the parts by name
     shares = {n: np.mean((picks >= bounds[i]) & (picks < bounds[i + 1])) for i, n in enumerate(names)}
     assert all(abs(shares[n] - weights[n]) < 0.02 for n in names), shares
-    teleop = [p for p in parts if p.dataset == "interventions"]
+    teleop = [p for p in parts if p.part == "interventions"]
     assert all(flags[p.episode_id][p.start:p.stop].all() for p in teleop)  # windows cover exactly the flagged steps
-    assert sum(p.steps for p in parts if p.dataset != "previous") == sum(len(f) for f in flags.values())
+    assert sum(p.steps for p in parts if p.part != "previous") == sum(len(f) for f in flags.values())
 
 
 @pytest.mark.usefixtures("prefect_harness")
@@ -139,10 +139,11 @@ def test_one_tiny_round_updates_the_catalog_and_trains_a_child(workspace, tmp_pa
     catalog = Catalog(workspace.catalog_path)
     refs = [EpisodeRef(**r) for r in catalog.select_episodes(datasets=["demo"])]
     base = job(tmp_path, (refs, workspace.norm_stats_path("demo")), "base", steps=2, eval_every=2, checkpoint_every=2)
-    train(replace(base, catalog=str(workspace.catalog_path), val_episodes=refs[:1]), progress=False)
+    train(replace(base, val_episodes=refs[:1]), progress=False, recorder=catalog)
 
-    row = dagger_round("base/step_0000002", episodes=2, steps=2, batch_size=4, warmup_steps=1, eval_trials=1,
-                       eval_seconds=1.0, stall_s=1.0, image_size=64)
+    tiny = {"steps": 2, "batch_size": 4, "warmup_steps": 1}
+    row = dagger_round("base/step_0000002", episodes=2, train=tiny, eval_trials=1, eval_seconds=1.0, stall_s=1.0,
+                       image_size=64)
     assert row["round"] == 1 and row["parent_checkpoint"] == "base/step_0000002"
     assert row["episodes"] == 2 and 0 < row["intervention_ratio"] <= 1
     child = catalog.checkpoint(row["new_checkpoint"])
@@ -153,14 +154,14 @@ def test_one_tiny_round_updates_the_catalog_and_trains_a_child(workspace, tmp_pa
     episodes = catalog.rows("SELECT status FROM episodes WHERE dataset = ?", [row["dataset"]])
     assert [e["status"] for e in episodes] == ["indexed", "indexed"]
     assert json.loads(stored["mixture"]) == {"previous": 0.8, "interventions": 0.1, "rest": 0.1}
-    again = dagger_round("base/step_0000002", episodes=2, steps=2, batch_size=4, warmup_steps=1, eval_trials=1,
-                         eval_seconds=1.0, stall_s=1.0, image_size=64)
+    again = dagger_round("base/step_0000002", episodes=2, train=tiny, eval_trials=1, eval_seconds=1.0, stall_s=1.0,
+                         image_size=64)
     assert again["round_id"] == row["round_id"]  # a rerun resumes the same round
     assert catalog.rows("SELECT count(*) AS n FROM dagger_rounds")[0]["n"] == 1
 
     # seeds: round r's rollouts take the r-th DAgger block, both evaluations the held-out range
-    second = dagger_round(episodes=1, steps=2, batch_size=4, warmup_steps=1, eval_trials=1, eval_seconds=1.0,
-                          stall_s=1.0, image_size=64)  # from the last round's checkpoint
+    second = dagger_round(episodes=1, train=tiny, eval_trials=1, eval_seconds=1.0, stall_s=1.0,
+                          image_size=64)  # from the last round's checkpoint
     assert second["round"] == 2 and second["parent_checkpoint"] == row["new_checkpoint"]
     recorded = catalog.rows("SELECT dataset, episode_id FROM episodes WHERE dataset LIKE 'dagger-%' ORDER BY ALL")
     assert [(r["dataset"], r["episode_id"]) for r in recorded] == [

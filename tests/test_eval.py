@@ -69,15 +69,13 @@ def test_chunking_pins_the_executed_prefix_into_the_next_chunk(monkeypatch):
 @pytest.fixture
 def trained_checkpoint(workspace, tmp_path):
     """A micro policy trained a few steps on real cache episodes, registered in the workspace's catalog."""
-    from dataclasses import replace
-
     from test_train import job, make_cache
 
     from abc_core.train import train
+    from catalog import Catalog
 
-    spec = replace(job(tmp_path, make_cache(tmp_path), "tiny-run", steps=2, eval_every=2, checkpoint_every=2),
-                   catalog=str(workspace.catalog_path))
-    train(spec, progress=False)
+    spec = job(tmp_path, make_cache(tmp_path), "tiny-run", steps=2, eval_every=2, checkpoint_every=2)
+    train(spec, progress=False, recorder=Catalog(workspace.catalog_path))
     return "tiny-run/step_0000002"
 
 

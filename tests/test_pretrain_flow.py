@@ -20,8 +20,8 @@ def test_pretrain_selects_by_sql_trains_and_resumes(workspace, tmp_path):
 
     synthetic.write_dataset(tmp_path / "demo", episodes=4, seconds=1.0, size=(64, 48))
     prepare_data([str(tmp_path / "demo")], "recorder", "demo", val_fraction=0.25, image_size=96)
-    summary = pretrain(datasets=["demo"], where="operator_id = 'op-0'", steps=2, batch_size=2, warmup_steps=1,
-                       eval_every=2, checkpoint_every=2)
+    tiny = {"steps": 2, "batch_size": 2, "warmup_steps": 1, "eval_every": 2, "checkpoint_every": 2}
+    summary = pretrain(datasets=["demo"], where="operator_id = 'op-0'", train=tiny)
     catalog = Catalog(workspace.catalog_path)
     run = catalog.rows("SELECT * FROM runs")[0]
     assert run["status"] == "finished" and run["kind"] == "pretrain" and run["run_id"] == summary["run_id"]
@@ -29,8 +29,7 @@ def test_pretrain_selects_by_sql_trains_and_resumes(workspace, tmp_path):
     assert catalog.rows("SELECT count(*) AS n FROM checkpoints")[0]["n"] == 1
     assert (workspace.runs_dir / run["run_id"] / "loss_curves.png").is_file()
 
-    again = pretrain(datasets=["demo"], where="operator_id = 'op-0'", steps=2, batch_size=2, warmup_steps=1,
-                     eval_every=2, checkpoint_every=2)
+    again = pretrain(datasets=["demo"], where="operator_id = 'op-0'", train=tiny)
     assert again["run_id"] == summary["run_id"] and again["step"] == 2
     assert catalog.rows("SELECT count(*) AS n FROM checkpoints")[0]["n"] == 1  # resumed at the end: nothing new
 
@@ -48,8 +47,7 @@ def test_pretrain_selects_by_sql_trains_and_resumes(workspace, tmp_path):
     from flows.finetune import finetune
 
     parent = summary["last"]
-    tuned = finetune(parent, datasets=["demo"], where="operator_id = 'op-1'", steps=2, batch_size=2, warmup_steps=1,
-                     eval_every=2, checkpoint_every=2)
+    tuned = finetune(parent, datasets=["demo"], where="operator_id = 'op-1'", train=tiny)
     child = catalog.rows("SELECT * FROM checkpoints WHERE run_id = ?", [tuned["run_id"]])[0]
     assert child["parent"] == parent and child["preset"] == "tiny"
     assert catalog.rows("SELECT kind, parent FROM runs WHERE run_id = ?", [tuned["run_id"]])[0] == {
@@ -66,3 +64,7 @@ def test_train_cli_refuses_bad_parameters_before_any_work(workspace):
     assert result.exit_code == 2 and "preset 'XXL'" in result.output
     result = runner.invoke(app, ["train", "--mixture", "a:1"])
     assert result.exit_code == 2 and "--mixture" in result.output
+    result = runner.invoke(app, ["finetune", "some-run/step_0000001", "--steps", "0"])
+    assert result.exit_code == 2 and "steps 0: expected >= 1" in result.output
+    result = runner.invoke(app, ["dagger", "--precision", "fp8"])
+    assert result.exit_code == 2 and "precision 'fp8'" in result.output

@@ -108,7 +108,7 @@ def test_correlations_equal_scipys_and_the_report_plots_them(workspace, tmp_path
                      "progress": progress, "strict_success": progress >= 0.8, "duration_s": 10.0,
                      "time_limit_s": 120.0, "config": json.dumps({})}
             catalog.record_trial(trial, {"x": round(progress * 10)}, {"x": 10})
-    report = eval_report(catalog, tmp_path / "report")
+    report = eval_report(catalog.checkpoint_table(), tmp_path / "report")
     got = report["correlations"]["sim vs real progress"]
     assert got["pearson_r"] == pytest.approx(stats.pearsonr(sim, real).statistic)
     assert got["pearson_p"] == pytest.approx(stats.pearsonr(sim, real).pvalue)

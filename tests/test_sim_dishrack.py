@@ -4,6 +4,7 @@ scored from real MuJoCo states, and the scripted demonstrator."""
 import mujoco
 import numpy as np
 import pytest
+from conftest import settle
 
 from abc_core.sim.experts.base import HOME, Driver, style
 from abc_core.sim.experts.dishrack import demonstrate
@@ -16,12 +17,6 @@ from abc_core.sim.tasks.dishrack import PLATE_REST_Z, Dishrack
 def dishrack():
     task = Dishrack()
     return task, task.make_station()
-
-
-def settle(task, station, seconds=1.0, action=HOME):
-    for _ in range(int(seconds * 30)):
-        station.step(action)
-        task.observe(station)
 
 
 def plates(task, station):

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from conftest import settle
 
 from abc_core.sim.experts.base import HOME, Driver, style
 from abc_core.sim.experts.mugs import demonstrate
@@ -14,12 +15,6 @@ from abc_core.sim.tasks.mugs import MUG_RADIUS, Mugs
 def mugs():
     task = Mugs()
     return task, task.make_station()
-
-
-def settle(task, station, seconds=1.0, action=HOME):
-    for _ in range(int(seconds * 30)):
-        station.step(action)
-        task.observe(station)
 
 
 def bottoms(station):

@@ -55,7 +55,12 @@ def job(tmp_path, cache, name="run", **train):
     config = TrainConfig(**{"steps": 6, "batch_size": 4, "warmup_steps": 2, "eval_every": 3, "checkpoint_every": 3,
                             "keep_best": 1, "val_batches": 1, "log_every": 1, "augment": True, **train})
     return TrainJob(run_id=name, run_dir=str(tmp_path / name), policy=MICRO, train=config, train_episodes=refs,
-                    val_episodes=refs[2:], norm_stats=str(norm), catalog=str(tmp_path / "catalog.duckdb"))
+                    val_episodes=refs[2:], norm_stats=str(norm))
+
+
+def recorded(tmp_path):
+    """The catalog a test's runs record into."""
+    return Catalog(tmp_path / "catalog.duckdb")
 
 
 def weights(run_dir, step):
@@ -63,7 +68,7 @@ def weights(run_dir, step):
 
 
 def test_a_run_records_checkpoints_metrics_and_curves(tmp_path, cache):
-    summary = train(job(tmp_path, cache), progress=False)
+    summary = train(job(tmp_path, cache), progress=False, recorder=recorded(tmp_path))
     run_dir = tmp_path / "run"
     assert summary["step"] == 6 and summary["last"] == "run/step_0000006"
     catalog = Catalog(tmp_path / "catalog.duckdb")
@@ -86,7 +91,7 @@ def test_a_run_records_checkpoints_metrics_and_curves(tmp_path, cache):
 
 def test_resume_after_a_kill_is_exact(tmp_path, cache):
     straight = job(tmp_path, cache, "straight", checkpoint_every=2, keep_best=3)
-    train(straight, progress=False)
+    train(straight, progress=False, recorder=recorded(tmp_path))
 
     killed = job(tmp_path, cache, "killed", checkpoint_every=2, keep_best=3)
     spec = killed.save(tmp_path / "killed.json")
@@ -116,19 +121,19 @@ def test_a_cpu_budget_stops_the_run_and_counts_across_resumes(tmp_path, cache):
                             "step = ?", [summary["step"]])[0]["value"]
 
     first = train(job(tmp_path, cache, "budget", steps=10**6, cpu_budget_s=2.0, checkpoint_every=10**6,
-                      eval_every=10**6), progress=False)
+                      eval_every=10**6), progress=False, recorder=catalog)
     assert 1 <= first["step"] < 10**6 and first["last"] == f"budget/step_{first['step']:07d}"
     assert 2.0 <= cpu_at_end(first) < 2.0 + 30  # stopped at the first step past the budget
     # a larger budget resumes from the last checkpoint and counts the CPU time already spent
     second = train(job(tmp_path, cache, "budget", steps=10**6, cpu_budget_s=4.0, checkpoint_every=10**6,
-                       eval_every=10**6), progress=False)
+                       eval_every=10**6), progress=False, recorder=catalog)
     assert second["step"] > first["step"] and 4.0 <= cpu_at_end(second)
     assert second["step"] - first["step"] < 1.5 * first["step"] + 3  # about 2 s more, not 4 s more
 
 
 def test_a_ddp_step_on_two_gloo_ranks_equals_one_process_on_the_same_batch(tmp_path, cache):
     kw = {"steps": 1, "eval_every": 1, "checkpoint_every": 1}
-    train(job(tmp_path, cache, "single", **kw), progress=False)
+    train(job(tmp_path, cache, "single", **kw), progress=False, recorder=recorded(tmp_path))
     spec = job(tmp_path, cache, "ddp", **kw).save(tmp_path / "ddp.json")
     out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
                           "29517", "-m", "abc_core.train", str(spec), "--no-progress"], capture_output=True, text=True,
@@ -155,7 +160,8 @@ def test_train_loss_falls_on_pipeline_data_and_a_checkpoint_samples_like_the_liv
     from abc_core.train.loop import Trainer
 
     trainer = Trainer(job(tmp_path, cache, "learn", steps=150, batch_size=8, lr=1e-3, warmup_steps=10,
-                          eval_every=150, checkpoint_every=150, log_every=10), progress=False)
+                          eval_every=150, checkpoint_every=150, log_every=10), progress=False,
+                      recorder=recorded(tmp_path))
     trainer.run()
     catalog = Catalog(tmp_path / "catalog.duckdb")
     losses = [r["value"] for r in catalog.rows(
@@ -172,11 +178,11 @@ def test_train_loss_falls_on_pipeline_data_and_a_checkpoint_samples_like_the_liv
 
 
 def test_finetune_starts_from_the_parent_and_records_lineage(tmp_path, cache):
-    train(job(tmp_path, cache, "base", steps=3), progress=False)
+    train(job(tmp_path, cache, "base", steps=3), progress=False, recorder=recorded(tmp_path))
     parent_dir = tmp_path / "base" / "checkpoints" / "step_0000003"
     child = replace(job(tmp_path, cache, "child", steps=3, lr=1e-5), kind="finetune", parent="base/step_0000003",
                     init_from=str(parent_dir), mixture={"synth": 1.0})
-    train(child, progress=False)
+    train(child, progress=False, recorder=recorded(tmp_path))
     catalog = Catalog(tmp_path / "catalog.duckdb")
     lineage = catalog.rows("SELECT ancestor FROM checkpoint_lineage WHERE checkpoint_id = 'child/step_0000003'")
     assert [r["ancestor"] for r in lineage] == ["base/step_0000003"]

@@ -15,6 +15,14 @@ from abc_core.sim.station import SIDES
 GRIPPERS = list(layout.GRIPPER_INDICES)
 
 
+def carry_motion(start: mink.SE3, now: mink.SE3, base: mink.SE3) -> mink.SE3:
+    """`base` moved as a tool moved from `start` to `now`: the translation in the world frame, the rotation about
+    the tool point."""
+    rotation = now.rotation() @ start.rotation().inverse() @ base.rotation()
+    translation = base.translation() + now.translation() - start.translation()
+    return mink.SE3.from_rotation_and_translation(rotation, translation)
+
+
 class LeaderMapping:
     def __init__(self, ik: BimanualIK, leader_ik: BimanualIK | None = None):
         """`ik`: the follower's kinematics; `leader_ik`: the leader's (the same arms by default)."""
@@ -22,10 +30,6 @@ class LeaderMapping:
         self._leader_start: dict[str, mink.SE3] = {}
         self._follower_start: dict[str, mink.SE3] = {}
         self._joints: np.ndarray | None = None
-
-    @property
-    def engaged(self) -> bool:
-        return self._joints is not None
 
     def start(self, leader14: np.ndarray, follower14: np.ndarray) -> None:
         """The intervention begins: remember both arms' tool poses."""
@@ -35,11 +39,8 @@ class LeaderMapping:
         self._joints = follower.copy()
 
     def follower_pose(self, leader14: np.ndarray, side: str) -> mink.SE3:
-        now, start = self.leader_ik.tcp_pose(np.asarray(leader14, float), side), self._leader_start[side]
-        base = self._follower_start[side]
-        rotation = now.rotation() @ start.rotation().inverse() @ base.rotation()
-        return mink.SE3.from_rotation_and_translation(
-            rotation, base.translation() + now.translation() - start.translation())
+        now = self.leader_ik.tcp_pose(np.asarray(leader14, float), side)
+        return carry_motion(self._leader_start[side], now, self._follower_start[side])
 
     def step(self, leader14: np.ndarray) -> np.ndarray:
         """The follower's 14-D joint targets for the leader's current joints."""

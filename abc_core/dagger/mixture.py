@@ -21,14 +21,14 @@ def runs(flags: np.ndarray, value: bool) -> list[tuple[int, int]]:
 
 def round_parts(previous: list[EpisodeRef], round_refs: list[EpisodeRef], flags: dict[str, np.ndarray]
                 ) -> tuple[list[EpisodeRef], dict[str, float]]:
-    """The three parts as one list of windows (their `dataset` names the part) and the weights of the parts
-    that have any steps (renormalized when one is empty, e.g. a round without interventions)."""
-    parts = [replace(r, dataset="previous") for r in previous]
+    """The three parts as one list of windows (`part` names each one's part) and the weights of the parts that
+    have any steps (renormalized when one is empty, e.g. a round without interventions)."""
+    parts = [replace(r, part="previous") for r in previous]
     for ref in round_refs:
         episode_flags = flags[ref.episode_id]
         for part, value in (("interventions", True), ("rest", False)):
-            parts += [replace(ref, dataset=part, start=a, stop=b) for a, b in runs(episode_flags, value)]
-    present = {p.dataset for p in parts}
+            parts += [replace(ref, part=part, start=a, stop=b) for a, b in runs(episode_flags, value)]
+    present = {p.part for p in parts}
     weights = {k: v for k, v in WEIGHTS.items() if k in present}
     total = sum(weights.values())
     return parts, {k: v / total for k, v in weights.items()}

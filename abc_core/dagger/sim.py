@@ -16,12 +16,11 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
-import mink
 import numpy as np
 
 from abc_core import layout
 from abc_core.dagger.intervention import InterventionStateMachine, Mode
-from abc_core.dagger.leader import LeaderMapping
+from abc_core.dagger.leader import LeaderMapping, carry_motion
 from abc_core.eval.runner import ChunkingPolicy
 from abc_core.formats.recorder import EpisodeRecorder
 from abc_core.sim.demos import segments
@@ -54,12 +53,9 @@ class SimulatedLeader:
         return self._joints.copy()
 
     def move(self, wanted14: np.ndarray) -> np.ndarray:
-        targets = {}
-        for s in SIDES:
-            want, f0, l0 = self.ik.tcp_pose(wanted14, s), self._follower0[s], self._leader0[s]
-            rotation = want.rotation() @ f0.rotation().inverse() @ l0.rotation()
-            targets[s] = mink.SE3.from_rotation_and_translation(
-                rotation, l0.translation() + want.translation() - f0.translation())
+        # the leader moves the way the expert wants the follower's tool to move
+        targets = {s: carry_motion(self._follower0[s], self.ik.tcp_pose(wanted14, s), self._leader0[s])
+                   for s in SIDES}
         self._joints = self.ik.solve(self._joints, targets)
         self._joints[list(layout.GRIPPER_INDICES)] = wanted14[list(layout.GRIPPER_INDICES)]
         return self._joints.copy()

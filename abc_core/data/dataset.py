@@ -34,6 +34,11 @@ class EpisodeRef:
     subtasks: tuple[tuple[int, int, str], ...] = ()
     start: int = 0  #: a window of the episode's steps [start, stop) to sample from (DAgger's segments)
     stop: int | None = None
+    part: str | None = None  #: the training mixture's part it is drawn in (default: its dataset)
+
+    @property
+    def mixture_part(self) -> str:
+        return self.part or self.dataset
 
     @property
     def steps(self) -> int:

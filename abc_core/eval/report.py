@@ -24,30 +24,22 @@ def correlations(x, y) -> dict:
     return out
 
 
-def checkpoint_table(catalog, task: str | None = None) -> list[dict]:
-    """One row per (checkpoint, task): sim and real strict success and progress, and the checkpoint's offline
-    metrics at its step."""
-    where, params = ("WHERE s.task = ?", [task]) if task else ("", [])
-    rows = catalog.rows(f"""
-        SELECT s.checkpoint_id, s.task,
-               max(s.strict_success) FILTER (WHERE s.mode = 'sim') AS sim_success,
-               max(s.progress) FILTER (WHERE s.mode = 'sim') AS sim_progress,
-               max(s.trials) FILTER (WHERE s.mode = 'sim') AS sim_trials,
-               max(s.strict_success) FILTER (WHERE s.mode = 'real') AS real_success,
-               max(s.progress) FILTER (WHERE s.mode = 'real') AS real_progress,
-               max(s.trials) FILTER (WHERE s.mode = 'real') AS real_trials,
-               any_value(c.metrics) AS metrics
-        FROM checkpoint_scores s LEFT JOIN checkpoints c USING (checkpoint_id) {where}
-        GROUP BY ALL ORDER BY ALL""", params)
+def with_offline_metrics(rows: list[dict]) -> list[dict]:
+    """The catalog's checkpoint table (`Catalog.checkpoint_table`) with each checkpoint's metrics JSON read into
+    `train_loss` and `val_action_error`."""
+    out = []
     for r in rows:
+        r = dict(r)
         metrics = json.loads(r.pop("metrics") or "{}")
         r["train_loss"], r["val_action_error"] = metrics.get("train_loss"), metrics.get("val_action_error")
-    return rows
+        out.append(r)
+    return out
 
 
-def eval_report(catalog, out_dir: Path, task: str | None = None) -> dict:
-    """The table, the correlations and `sim_vs_real.png` (four scatter plots) in `out_dir`."""
-    rows = checkpoint_table(catalog, task)
+def eval_report(checkpoints: list[dict], out_dir: Path) -> dict:
+    """From the catalog's checkpoint table (sim and real success and progress per checkpoint and task, with the
+    checkpoint's metrics): the table, the correlations and `sim_vs_real.png` (four scatter plots) in `out_dir`."""
+    rows = with_offline_metrics(checkpoints)
     both = [r for r in rows if r["sim_progress"] is not None and r["real_progress"] is not None]
     pairs = {
         "sim vs real strict success": ([r["sim_success"] for r in both], [r["real_success"] for r in both]),

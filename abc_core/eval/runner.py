@@ -46,11 +46,6 @@ class Timings:
     physics: float = 0.0
     render: float = 0.0
 
-    def add(self, other: Timings) -> None:
-        self.policy += other.policy
-        self.physics += other.physics
-        self.render += other.render
-
 
 @dataclass
 class ChunkingPolicy:

@@ -153,3 +153,10 @@ def rubric_template(task: str, **task_options) -> dict[str, int]:
     items = sim_task.rubric(station).items
     station.close()
     return dict.fromkeys(items, 1)
+
+
+def scoring_sheet(spec: str) -> tuple[dict[str, int], float]:
+    """What a real-robot trial of a task variant ("bottles:bottles=1") is scored by: its rubric items with the
+    points each is worth, and its time limit (s)."""
+    name, options = parse_task(spec)
+    return rubric_template(name, **options), make_task(name, **options).time_limit_s

@@ -16,7 +16,16 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from abc_core import layout
-from abc_core.episode import Episode, EpisodeError, Frames, subtasks_from_times
+from abc_core.episode import (
+    FOLDER_GLOB,
+    Episode,
+    EpisodeError,
+    Frames,
+    episode_id_of,
+    episode_name,
+    is_episode_folder,
+    subtasks_from_times,
+)
 from abc_core.formats.source import source_path, source_uri
 from abc_core.video.decode import H264Decoder
 
@@ -32,7 +41,7 @@ METADATA_NAME = "session-metadata"
 def detect(path: Path) -> bool:
     path = Path(path)
     return (path.is_file() and path.suffix == ".mcap") or (path / FILE_NAME).is_file() or any(
-        path.glob(f"episode_*/{FILE_NAME}")) or any(path.glob(f"*/episode_*/{FILE_NAME}"))
+        path.glob(f"{FOLDER_GLOB}/{FILE_NAME}")) or any(path.glob(f"*/{FOLDER_GLOB}/{FILE_NAME}"))
 
 
 def discover(path: Path, **options: object) -> list[str]:
@@ -41,13 +50,13 @@ def discover(path: Path, **options: object) -> list[str]:
         return [source_uri(path)]
     if (path / FILE_NAME).is_file():
         return [source_uri(path / FILE_NAME)]
-    files = {*path.glob(f"episode_*/{FILE_NAME}"), *path.glob(f"*/episode_*/{FILE_NAME}")}
+    files = {*path.glob(f"{FOLDER_GLOB}/{FILE_NAME}"), *path.glob(f"*/{FOLDER_GLOB}/{FILE_NAME}")}
     return [source_uri(p) for p in sorted(files)]
 
 
 def guess_id(uri: str) -> str:
     path = source_path(uri)[0]
-    return (path.parent.name if path.name == FILE_NAME else path.stem).removeprefix("episode_")
+    return episode_id_of(path.parent.name if path.name == FILE_NAME else path.stem)
 
 
 def top_eye(episode_id: str) -> str:
@@ -74,7 +83,7 @@ def _stamp(message, log_time: int) -> int:
 
 def read(uri: str, **options: object) -> Episode:
     path = source_path(uri)[0]
-    name = f"episode_{guess_id(uri)}"
+    name = episode_name(guess_id(uri))
     if not path.is_file():
         raise EpisodeError(name, "no such MCAP file", path)
     if path.stat().st_size == 0:
@@ -105,7 +114,7 @@ def read(uri: str, **options: object) -> Episode:
         raise EpisodeError(name, f"cannot decode messages: {type(e).__name__}: {e}", path) from e
 
     episode_id = metadata.get("session-uuid") or guess_id(uri)
-    name = f"episode_{episode_id}"
+    name = episode_name(episode_id)
     cameras = dict(CAMERA_TOPICS)
     if cameras["top"] not in streams and any(t in streams for t in STEREO_TOP):
         eye = top_eye(episode_id)
@@ -137,7 +146,7 @@ def read(uri: str, **options: object) -> Episode:
 
     states, actions = vector("state"), vector("action")
     prompt = next((v for v in streams.get(INSTRUCTION_TOPIC, _Stream([], [])).values if v), "")
-    task = path.parent.parent.name if path.parent.name.startswith("episode_") else path.parent.name
+    task = path.parent.parent.name if is_episode_folder(path.parent.name) else path.parent.name
     resolutions = {role: _frame_size(first_frames[topic], name, topic, path) for role, topic in cameras.items()}
     selections = {role: streams[topic].select(ticks) for role, topic in cameras.items()}
 

@@ -33,7 +33,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from abc_core import layout
-from abc_core.episode import Episode, EpisodeError, Frames
+from abc_core.episode import Episode, EpisodeError, Frames, episode_name
 from abc_core.formats.source import source_path, source_uri
 from abc_core.video.decode import count_video_frames, iter_video
 
@@ -281,7 +281,7 @@ def guess_id(uri: str) -> str:
 def read(uri: str, **options: object) -> Episode:
     mapping = LeRobotMapping(**options)
     root, index = _root_and_index(uri)
-    name = f"episode_{index:06d}"
+    name = episode_name(f"{index:06d}")
     try:
         return _read(_Dataset.open(root), index, mapping, uri).validate()
     except _Bad as e:
@@ -289,7 +289,7 @@ def read(uri: str, **options: object) -> Episode:
 
 
 def _read(ds: _Dataset, index: int, mapping: LeRobotMapping, uri: str) -> Episode:
-    name = f"episode_{index:06d}"
+    name = episode_name(f"{index:06d}")
     fps = ds.info["fps"]
     if fps != layout.FPS:
         raise _Bad(f"dataset fps is {fps}; our clock is {layout.FPS} Hz and resampling LeRobot data is not "

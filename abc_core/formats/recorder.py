@@ -24,7 +24,16 @@ import av
 import numpy as np
 
 from abc_core import layout
-from abc_core.episode import Episode, EpisodeError, Frames, Subtask
+from abc_core.episode import (
+    FOLDER_GLOB,
+    Episode,
+    EpisodeError,
+    Frames,
+    Subtask,
+    episode_folder,
+    episode_id_of,
+    episode_name,
+)
 from abc_core.formats.source import source_path, source_uri
 from abc_core.video.decode import count_video_frames, iter_video
 from abc_core.video.encode import EncoderSettings, VideoWriter
@@ -35,20 +44,21 @@ VERSION = 1
 
 def detect(path: Path) -> bool:
     path = Path(path)
-    return (path / "episode.json").is_file() or any(path.glob("episode_*/episode.json")) or any(
-        path.glob("*/episode_*/episode.json"))
+    return (path / "episode.json").is_file() or any(path.glob(f"{FOLDER_GLOB}/episode.json")) or any(
+        path.glob(f"*/{FOLDER_GLOB}/episode.json"))
 
 
 def discover(path: Path, **options: object) -> list[str]:
     path = Path(path)
     if (path / "episode.json").is_file():
         return [source_uri(path)]
-    folders = sorted({p.parent for p in [*path.glob("episode_*/episode.json"), *path.glob("*/episode_*/episode.json")]})
+    found = [*path.glob(f"{FOLDER_GLOB}/episode.json"), *path.glob(f"*/{FOLDER_GLOB}/episode.json")]
+    folders = sorted({p.parent for p in found})
     return [source_uri(p) for p in folders]
 
 
 def guess_id(uri: str) -> str:
-    return source_path(uri)[0].name.removeprefix("episode_")
+    return episode_id_of(source_path(uri)[0].name)
 
 
 def read(uri: str, **options: object) -> Episode:
@@ -61,7 +71,7 @@ def read(uri: str, **options: object) -> Episode:
         raise EpisodeError(name, "missing episode.json", meta_path) from e
     except json.JSONDecodeError as e:
         raise EpisodeError(name, f"episode.json is not valid JSON ({e})", meta_path) from e
-    name = f"episode_{meta.get('episode_id', guess_id(uri))}"
+    name = episode_name(meta.get("episode_id", guess_id(uri)))
     if meta.get("fps", layout.FPS) != layout.FPS:
         raise EpisodeError(name, f"fps {meta['fps']}, expected {layout.FPS}", meta_path)
 
@@ -118,7 +128,7 @@ class EpisodeRecorder:
     def __init__(self, root: Path, episode_id: str, task: str,
                  encoder: EncoderSettings = EncoderSettings(crf=20, threads=1)):
         self.episode_id, self.task = episode_id, task
-        self.final = Path(root) / task / f"episode_{episode_id}"
+        self.final = episode_folder(Path(root) / task, episode_id)
         self.final.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{self.final.name}-", dir=self.final.parent))
         self._writers = {r: VideoWriter(self.tmp / f"{r}.mp4", encoder) for r in layout.CAMERA_ROLES}
@@ -143,7 +153,7 @@ class EpisodeRecorder:
                with_interventions: bool = False, extra: dict | None = None) -> Path:
         counts = {r: w.close() for r, w in self._writers.items()}
         if any(n != len(self) for n in counts.values()):
-            raise ValueError(f"episode_{self.episode_id}: video frames {counts}, {len(self)} state rows")
+            raise ValueError(f"{episode_name(self.episode_id)}: video frames {counts}, {len(self)} state rows")
         np.save(self.tmp / "states.npy", np.stack(self.states))
         np.save(self.tmp / "actions.npy", np.stack(self.actions))
         if with_interventions:
@@ -198,5 +208,5 @@ def write_episode(
             if count <= len(states):
                 recorder.add(frame, states[count - 1], actions[count - 1], flags[count - 1])
         if count != len(states):
-            raise ValueError(f"episode_{episode_id}: {count} video frames, {len(states)} state rows")
+            raise ValueError(f"{episode_name(episode_id)}: {count} video frames, {len(states)} state rows")
         return recorder.finish(with_interventions=interventions is not None, **meta)

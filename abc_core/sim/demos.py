@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from abc_core import layout
-from abc_core.episode import Subtask
+from abc_core.episode import Subtask, episode_folder
 from abc_core.formats.recorder import EpisodeRecorder
 from abc_core.sim import DEMO_SEED
 from abc_core.sim.env import RolloutVideo, SimEnv, StepInfo, make_env
@@ -96,7 +96,7 @@ def generate(task: str, episodes: int, out: Path, operators: int = len(STYLES), 
         raise ValueError(f"operators {operators}: expected 1 to {len(STYLES)} ({', '.join(STYLES)})")
     names = list(STYLES)[:operators]
     specs = [DemoSpec(task, seed + i, names[i % operators], **spec_options) for i in range(episodes)]
-    todo = [s for s in specs if not (out / task / f"episode_{s.episode_id}" / "episode.json").is_file()]
+    todo = [s for s in specs if not (episode_folder(out / task, s.episode_id) / "episode.json").is_file()]
     workers = workers or min(len(todo), multiprocessing.cpu_count()) or 1
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc=f"sim demos ({task})", unit="ep",
                disable=not progress)
@@ -110,7 +110,7 @@ def generate(task: str, episodes: int, out: Path, operators: int = len(STYLES), 
             bar.update()
             bar.set_postfix(success=f"{successes}/{bar.n - (len(specs) - len(todo))}")
     bar.close()
-    return [out / task / f"episode_{s.episode_id}" for s in specs]
+    return [episode_folder(out / task, s.episode_id) for s in specs]
 
 
 def render_rollout(task: str, seed: int, path: Path, style_name: str = "careful", image_size: int = 224,

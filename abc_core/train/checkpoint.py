@@ -28,7 +28,10 @@ def step_dir(run_dir: Path, step: int) -> Path:
     return Path(run_dir) / "checkpoints" / f"step_{step:07d}"
 
 
-def save_checkpoint(folder: Path, policy: ABCPolicy, meta: dict, norm_stats: Path, trainer: dict | None) -> Path:
+def save_checkpoint(folder: Path, policy: ABCPolicy, meta: dict, norm_stats: Path, trainer: dict | None,
+                    vocabulary_from: Path | None = None) -> Path:
+    """Write a checkpoint folder atomically. A CLIP text encoder's vocabulary is copied from its weights folder,
+    or from `vocabulary_from` (the parent checkpoint, for a run continued where that folder is gone)."""
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{folder.name}-", dir=folder.parent))
@@ -40,7 +43,7 @@ def save_checkpoint(folder: Path, policy: ABCPolicy, meta: dict, norm_stats: Pat
         if policy.config.text_weights:
             for name in ("vocab.json", "merges.txt"):
                 source = Path(policy.config.text_weights) / name
-                shutil.copyfile(source if source.is_file() else Path(meta["tokenizer_dir"]) / name, tmp / name)
+                shutil.copyfile(source if source.is_file() else Path(vocabulary_from) / name, tmp / name)
         if trainer is not None:
             torch.save(trainer, tmp / "trainer.pt")
         if folder.exists():
@@ -62,6 +65,14 @@ class Checkpoint:
     @property
     def step(self) -> int:
         return int(self.meta["step"])
+
+
+def read_policy_config(folder: str | Path) -> PolicyConfig:
+    """A checkpoint's policy config, without loading its weights."""
+    config_path = Path(folder) / "config.json"
+    if not config_path.is_file():
+        raise FileNotFoundError(f"{folder}: not a checkpoint (no config.json)")
+    return PolicyConfig.from_json(json.loads(config_path.read_text())["policy"])
 
 
 def load_checkpoint(folder: str | Path, map_location: str = "cpu") -> Checkpoint:

@@ -1,90 +1,76 @@
-"""What a training run is: the recipe (`TrainConfig`) and the job (`TrainJob`: model, data, where it writes), both
-JSON-serializable, so the same job runs in-process, under torchrun, or on a cluster."""
+"""The training recipe (`TrainConfig`), declared once, and the recipes of finetuning and DAgger rounds. Plain
+dataclasses with no torch behind them, so the CLI and the flows make their options from them cheaply."""
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass, field, fields
-from pathlib import Path
+from dataclasses import dataclass, field, fields, make_dataclass
 
-from abc_core.data.dataset import EpisodeRef
-from abc_core.models.policy import PolicyConfig
+
+def setting(default, doc: str):
+    """A training setting: its default and a one-line doc, which become the CLI option's help."""
+    return field(default=default, metadata={"doc": doc})
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    steps: int = 1000
-    cpu_budget_s: float | None = None  #: stop sooner once training used this much CPU time (all threads, resumes)
-    batch_size: int = 32  #: per optimizer step, over all ranks and accumulation micro-batches
-    lr: float = 1e-4
-    warmup_steps: int = 1000  #: linear warmup, then constant
-    vision_lr_scale: float = 0.1
-    weight_decay: float = 0.01
-    betas: tuple[float, float] = (0.9, 0.95)
-    grad_clip: float = 10.0
-    accumulate: int = 1  #: micro-batches per optimizer step
-    precision: str = "auto"  #: "auto" (bf16 autocast where the device supports it), "bf16" or "fp32"
-    compile: bool = False  #: torch.compile the policy
-    eval_every: int = 100
-    checkpoint_every: int = 500
-    keep_best: int = 3  #: checkpoints kept by val action error (the latest is always kept, for resume)
-    val_batches: int = 4
-    log_every: int = 10
-    workers: int = 0  #: DataLoader workers per rank
-    augment: bool = True
-    seed: int = 0
-    device: str = "auto"  #: "auto": CUDA when available
+    """The training recipe, declared once: the `abc train | finetune | dagger` options and the `train` parameter of
+    the pretrain, finetune and dagger-round flows are made from these fields. The defaults are pretraining's;
+    `FinetuneConfig` and `DaggerConfig` change only what those recipes change."""
+
+    steps: int = setting(2000, "optimizer steps")
+    cpu_budget_s: float | None = setting(None, "stop sooner once training used this much CPU time (all threads, "
+                                               "counted across resumes)")
+    batch_size: int = setting(32, "samples per optimizer step, over all ranks and accumulation micro-batches")
+    lr: float = setting(1e-4, "peak learning rate")
+    warmup_steps: int = setting(1000, "linear warmup steps, then constant")
+    vision_lr_scale: float = setting(0.1, "the vision encoder's learning rate as a multiple of lr")
+    weight_decay: float = setting(0.01, "AdamW weight decay (not on biases and norms)")
+    betas: tuple[float, float] = setting((0.9, 0.95), "AdamW betas")
+    grad_clip: float = setting(10.0, "gradient-norm clip")
+    accumulate: int = setting(1, "micro-batches per optimizer step")
+    precision: str = setting("auto", "auto (bf16 autocast where the device supports it), bf16 or fp32")
+    compile: bool = setting(False, "torch.compile the policy")
+    eval_every: int | None = setting(100, "steps between offline evaluations (val loss, val action error), and one "
+                                          "at the end; none: only at the end")
+    checkpoint_every: int | None = setting(500, "steps between checkpoints, and one at the end; none: only at the end")
+    keep_best: int = setting(3, "checkpoints kept by val action error (the newest is always kept, for resume)")
+    val_batches: int = setting(4, "batches per offline evaluation")
+    log_every: int = setting(10, "steps between train-loss logs")
+    loader_workers: int = setting(0, "DataLoader worker processes per rank")
+    augment: bool = setting(True, "ABC's image augmentations")
+    seed: int = setting(0, "seed of the data order and every random draw")
+    device: str = setting("auto", "auto (CUDA when available), cpu, cuda, cuda:N")
 
     def __post_init__(self):
-        if self.batch_size < 1 or self.steps < 1 or self.accumulate < 1:
-            raise ValueError("steps, batch_size and accumulate must be >= 1")
+        for name in ("steps", "batch_size", "accumulate", "eval_every", "checkpoint_every", "keep_best",
+                     "val_batches", "log_every"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"{name} {getattr(self, name)}: expected >= 1")
         if self.cpu_budget_s is not None and self.cpu_budget_s <= 0:
             raise ValueError(f"cpu_budget_s {self.cpu_budget_s}: expected a positive number of seconds")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ValueError(f"precision {self.precision!r}: expected auto, bf16 or fp32")
+        if self.loader_workers < 0 or self.warmup_steps < 0:
+            raise ValueError("loader_workers and warmup_steps must be >= 0")
+        object.__setattr__(self, "betas", tuple(self.betas))  # JSON and Prefect hand it over as a list
 
 
-@dataclass
-class TrainJob:
-    run_id: str
-    run_dir: str
-    policy: PolicyConfig
-    train: TrainConfig
-    train_episodes: list[EpisodeRef]
-    val_episodes: list[EpisodeRef]
-    norm_stats: str  #: norm_stats.json the run trains with (copied into every checkpoint)
-    catalog: str | None = None  #: the catalog file to record the run, metrics and checkpoints in
-    kind: str = "pretrain"
-    parent: str | None = None  #: catalog id of the checkpoint the run starts from
-    init_from: str | None = None  #: that checkpoint's folder (its weights initialize the policy)
-    mixture: dict[str, float] | None = None  #: dataset -> weight; None: every step equally likely
-    selection: dict = field(default_factory=dict)  #: how the episodes were chosen (SQL, datasets), for the record
+def recipe(name: str, base: type[TrainConfig] = TrainConfig, **defaults) -> type[TrainConfig]:
+    """A TrainConfig with other defaults, as a class of its own: a flow parameter typed with it fills what a run
+    leaves out from the recipe, not from pretraining. Fields keep their types and docs."""
+    known = {f.name: f for f in fields(base)}
+    unknown = set(defaults) - set(known)
+    if unknown:
+        raise TypeError(f"recipe {name}: no such settings {sorted(unknown)}")
+    changed = [(k, known[k].type, field(default=v, metadata=known[k].metadata)) for k, v in defaults.items()]
+    cls = make_dataclass(name, changed, bases=(base,), frozen=True)
+    cls.__module__ = __name__
+    cls.__doc__ = f"{base.__name__} with the {name.removesuffix('Config').lower()} recipe's defaults: {defaults}"
+    return cls
 
-    def to_json(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in fields(self)}
-        d["policy"], d["train"] = self.policy.to_json(), asdict(self.train)
-        d["train_episodes"] = [asdict(e) for e in self.train_episodes]
-        d["val_episodes"] = [asdict(e) for e in self.val_episodes]
-        return d
 
-    @classmethod
-    def from_json(cls, d: dict) -> TrainJob:
-        def refs(rows):
-            return [EpisodeRef(**{**r, "subtasks": tuple(map(tuple, r.get("subtasks", ())))}) for r in rows]
-
-        train = dict(d["train"])
-        train["betas"] = tuple(train["betas"])
-        return cls(**{**d, "policy": PolicyConfig.from_json(d["policy"]), "train": TrainConfig(**train),
-                      "train_episodes": refs(d["train_episodes"]), "val_episodes": refs(d["val_episodes"])})
-
-    def save(self, path: Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.to_json(), indent=1))
-        tmp.replace(path)
-        return path
-
-    @classmethod
-    def load(cls, path: Path) -> TrainJob:
-        return cls.from_json(json.loads(Path(path).read_text()))
+#: the released finetune: the pretraining recipe at LR 1e-5
+FinetuneConfig = recipe("FinetuneConfig", steps=1000, lr=1e-5)
+#: a DAgger round: a short continuation on the round's mixture, one checkpoint, kept
+DaggerConfig = recipe("DaggerConfig", steps=200, batch_size=8, lr=1e-5, warmup_steps=10, eval_every=None,
+                      checkpoint_every=None, keep_best=1)

@@ -1,9 +1,9 @@
 """The training loop: AdamW (0.9, 0.95) with a separate vision LR scale, linear warmup then constant, grad-norm
 clipping, gradient accumulation, bf16 autocast where the device has it, optional torch.compile, and DDP when
-launched by torchrun (gloo on CPU, NCCL on GPUs). Offline metrics every `eval_every` steps go to the catalog,
-TensorBoard and metrics.jsonl; checkpoints every `checkpoint_every` steps and at the end keep the best k by val
-action error. A rerun of the same job resumes exactly where the last checkpoint left off: weights, optimizer,
-scheduler, RNG states and the position in the data order."""
+launched by torchrun (gloo on CPU, NCCL on GPUs). Offline metrics every `eval_every` steps go to TensorBoard,
+the run's history and a `RunRecorder` (the catalog, when a task runs it); checkpoints every `checkpoint_every`
+steps and at the end keep the best k by val action error. A rerun of the same job resumes exactly where the last
+checkpoint left off: weights, optimizer, scheduler, RNG states and the position in the data order."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from contextlib import nullcontext
 from dataclasses import replace
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -32,10 +33,27 @@ from abc_core.data.norm import NormStats
 from abc_core.models.policy import ABCPolicy, build_policy
 from abc_core.plots import pyplot, save_png
 from abc_core.train.checkpoint import latest, load_checkpoint, save_checkpoint, step_dir
-from abc_core.train.config import TrainConfig, TrainJob
+from abc_core.train.config import TrainConfig
+from abc_core.train.job import TrainJob
 
 log = logging.getLogger(__name__)
-EVAL_SEED = 1234
+VAL_NOISE_SEED = 1234  #: the noise of every offline evaluation, so that its numbers compare across steps
+
+
+class RunRecorder(Protocol):
+    """Where a run reports its start, metrics, checkpoints and end (rank 0 only). `catalog.Catalog` is one."""
+
+    def record_run(self, run_id: str, kind: str, config: dict, run_dir: str, parent: str | None,
+                   selection: dict | None) -> None: ...
+
+    def record_metrics(self, run_id: str, step: int, metrics: dict[str, float]) -> None: ...
+
+    def record_checkpoint(self, checkpoint_id: str, run_id: str, step: int, preset: str, conditioning: str,
+                          path: str, parent: str | None, mixture: dict | None, metrics: dict) -> None: ...
+
+    def prune_checkpoint(self, checkpoint_id: str) -> None: ...
+
+    def finish_run(self, run_id: str) -> None: ...
 
 
 class BatchStream(Sampler[list[int]]):
@@ -109,14 +127,15 @@ def to_device(batch: dict, device: torch.device) -> dict:
 
 def datasets(episodes: list[EpisodeRef], norm: NormStats, config: DataConfig,
              mixture: dict[str, float] | None) -> tuple[ConcatDataset, list[int], list[float]]:
-    """The training set as one dataset per source dataset, with the mixture's weights (default: by steps)."""
-    names = sorted({e.dataset for e in episodes})
-    parts = [ChunkDataset([e for e in episodes if e.dataset == n], norm, config) for n in names]
+    """The training set as one dataset per mixture part (by default each source dataset is one), with the
+    mixture's weights (default: by steps)."""
+    names = sorted({e.mixture_part for e in episodes})
+    parts = [ChunkDataset([e for e in episodes if e.mixture_part == n], norm, config) for n in names]
     sizes = [len(p) for p in parts]
     if mixture:
         unknown = set(mixture) - set(names)
         if unknown:
-            raise ValueError(f"mixture names datasets with no selected episodes: {sorted(unknown)}")
+            raise ValueError(f"mixture names parts with no selected episodes: {sorted(unknown)}")
         w = normalize_weights({n: mixture.get(n, 0.0) for n in names})
     else:
         w = normalize_weights(dict(zip(names, sizes, strict=True)))
@@ -130,7 +149,7 @@ def evaluate(policy: ABCPolicy, data: ChunkDataset, cfg: TrainConfig, device: to
     policy.eval()
     size = max(1, cfg.batch_size // max(1, cfg.accumulate))
     picks = np.linspace(0, len(data) - 1, min(len(data), size * cfg.val_batches)).astype(int)
-    generator = torch.Generator().manual_seed(EVAL_SEED)
+    generator = torch.Generator().manual_seed(VAL_NOISE_SEED)
     losses, errors, weights = [], [], []
     loader = DataLoader(torch.utils.data.Subset(data, picks.tolist()), batch_size=size)
     for batch in loader:
@@ -166,7 +185,7 @@ def write_curves(run_dir: Path, history: list[dict]) -> Path | None:
 
 
 class Trainer:
-    def __init__(self, job: TrainJob, progress: bool = True):
+    def __init__(self, job: TrainJob, progress: bool = True, recorder: RunRecorder | None = None):
         self.job, self.cfg = job, job.train
         self.rank, self.local_rank, self.world = distributed()
         self.main = self.rank == 0
@@ -178,11 +197,7 @@ class Trainer:
             raise ValueError(f"batch size {self.cfg.batch_size} must split into {self.cfg.accumulate} micro-batches "
                              f"divisible by {self.world} ranks")
         self.micro_batch = micro
-        self.catalog = None
-        if job.catalog and self.main:
-            from catalog import Catalog
-
-            self.catalog = Catalog(Path(job.catalog))
+        self.recorder = recorder if self.main else None
 
     # -- state --------------------------------------------------------------------------------------------------
     def _build(self) -> None:
@@ -242,10 +257,10 @@ class Trainer:
             image_size=size, augment=AugmentConfig() if cfg.augment else None, seed=cfg.seed), job.mixture)
         val_set = ChunkDataset(job.val_episodes or job.train_episodes[:1], norm, DataConfig(image_size=size))
         stream = BatchStream(sizes, weights, self.micro_batch, self.position, cfg.seed, self.rank, self.world)
-        extra = {"persistent_workers": True, "multiprocessing_context": "forkserver"} if cfg.workers else {}
-        batches = iter(DataLoader(train_set, batch_sampler=stream, num_workers=cfg.workers, **extra))
-        if self.catalog:
-            self.catalog.record_run(job.run_id, job.kind, job.to_json() | {"train_episodes": len(
+        extra = {"persistent_workers": True, "multiprocessing_context": "forkserver"} if cfg.loader_workers else {}
+        batches = iter(DataLoader(train_set, batch_sampler=stream, num_workers=cfg.loader_workers, **extra))
+        if self.recorder:
+            self.recorder.record_run(job.run_id, job.kind, job.to_json() | {"train_episodes": len(
                 job.train_episodes), "val_episodes": len(job.val_episodes)}, str(self.run_dir), job.parent,
                 job.selection | {"mixture": job.mixture})
         writer = None
@@ -282,10 +297,10 @@ class Trainer:
                 self._log({"train_loss": train_loss, "grad_norm": float(grad_norm),
                            "lr": self.scheduler.get_last_lr()[0], "cpu_s": self.cpu_s}, writer)
                 bar.set_postfix(loss=f"{train_loss:.4f}")
-            if self.step % cfg.eval_every == 0 or last:
+            if last or (cfg.eval_every and self.step % cfg.eval_every == 0):
                 metrics = evaluate(self.policy, val_set, cfg, self.device) if self.main else {}
                 self._log(metrics, writer)
-            if self.step % cfg.checkpoint_every == 0 or last:
+            if last or (cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0):
                 self._checkpoint()
         bar.close()
         summary = {"run_id": job.run_id, "step": self.step, "best": self.best[0]["id"] if self.best else None,
@@ -294,8 +309,8 @@ class Trainer:
             writer.close()
             write_curves(self.run_dir, self.history)
             (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
-            if self.catalog:
-                self.catalog.finish_run(job.run_id)
+            if self.recorder:
+                self.recorder.finish_run(job.run_id)
         if self.world > 1:
             dist.barrier()
         return summary
@@ -332,8 +347,8 @@ class Trainer:
             self.history.append({"step": self.step, **metrics})
         for name, value in metrics.items():
             writer.add_scalar(name, value, self.step)
-        if self.catalog:
-            self.catalog.record_metrics(self.job.run_id, self.step, metrics)
+        if self.recorder:
+            self.recorder.record_metrics(self.job.run_id, self.step, metrics)
 
     def _checkpoint(self) -> None:
         states = self._rng_states()
@@ -353,13 +368,12 @@ class Trainer:
                    "rng": states, "cpu_s": self.cpu_s}
         meta = {"run_id": job.run_id, "step": self.step, "parent": job.parent, "metrics": metrics,
                 "mixture": job.mixture, "kind": job.kind}
-        if job.init_from:
-            meta["tokenizer_dir"] = job.init_from
-        save_checkpoint(folder, self.policy, meta, Path(job.norm_stats), trainer)
+        save_checkpoint(folder, self.policy, meta, Path(job.norm_stats), trainer,
+                        vocabulary_from=Path(job.init_from) if job.init_from else None)
         self.best = keep
-        if self.catalog:
+        if self.recorder:
             config = self.policy.config
-            self.catalog.record_checkpoint(checkpoint_id, job.run_id, self.step, config.preset, config.conditioning,
+            self.recorder.record_checkpoint(checkpoint_id, job.run_id, self.step, config.preset, config.conditioning,
                                            str(folder), job.parent, job.mixture, metrics)
         kept = {step_dir(self.run_dir, b["step"]) for b in keep} | {folder}
         for older in (self.run_dir / "checkpoints").glob("step_*"):
@@ -368,12 +382,12 @@ class Trainer:
             (older / "trainer.pt").unlink(missing_ok=True)  # only the newest is resumed from
             if older not in kept:  # neither among the best k nor the newest
                 shutil.rmtree(older, ignore_errors=True)
-                if self.catalog:
-                    self.catalog.prune_checkpoint(f"{job.run_id}/{older.name}")
+                if self.recorder:
+                    self.recorder.prune_checkpoint(f"{job.run_id}/{older.name}")
         if self.world > 1:
             dist.barrier()
 
 
-def train(job: TrainJob, progress: bool = True) -> dict:
+def train(job: TrainJob, progress: bool = True, recorder: RunRecorder | None = None) -> dict:
     """Run (or resume) `job` in this process; under torchrun, every rank calls this."""
-    return Trainer(job, progress).run()
+    return Trainer(job, progress, recorder).run()

@@ -9,17 +9,19 @@ import os
 import shutil
 import uuid
 from dataclasses import dataclass
+from fractions import Fraction
 from functools import cached_property
 from pathlib import Path
 
+import av
 import numpy as np
 
 from abc_core import layout
 from abc_core.episode import Episode, EpisodeError
-from abc_core.video.encode import EncoderSettings, VideoWriter, verify_cache_video
+from abc_core.video.encode import EncoderSettings, VideoWriter
 from abc_core.video.frame_index import FrameIndex
 from abc_core.video.letterbox import letterbox
-from abc_core.video.storage import join_uri, read_bytes, upload_folder
+from abc_core.video.storage import join_uri, open_source, read_bytes, upload_folder
 
 STATES_ACTIONS = "states_actions.bin"
 VIDEO = "combined_camera-images-rgb.mp4"
@@ -134,3 +136,42 @@ def _replace_dir(src: Path, dest: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.rename(src, dest)
+
+
+def verify_cache_video(uri: str | Path, num_steps: int, episode: str, *, client=None) -> None:
+    """Read the packets of a cache MP4 and raise `EpisodeError` unless it has the ABC layout exactly:
+    `num_steps` frames, pts = 512·k in time base 1/15360, keyframes at k % 30 == 0 and nowhere else,
+    decode order == presentation order (no B-frames), and the moov atom ahead of the media data."""
+    path = str(uri)
+    source = open_source(uri, client=client)
+    try:
+        container = av.open(source, format="mp4")
+    except av.FFmpegError as e:
+        source.close()
+        raise EpisodeError(episode, f"cannot open video: {e}", path) from e
+    with source, container:
+        if not container.streams.video:
+            raise EpisodeError(episode, "no video stream", path)
+        stream = container.streams.video[0]
+        if stream.time_base != Fraction(1, layout.MP4_TIME_BASE):
+            raise EpisodeError(episode, f"time base {stream.time_base}, expected 1/{layout.MP4_TIME_BASE}", path)
+        if stream.codec_context.name != "h264":
+            raise EpisodeError(episode, f"codec {stream.codec_context.name}, expected h264", path)
+        k = -1
+        for k, packet in enumerate(p for p in container.demux(stream) if p.size):
+            expected = k * layout.PTS_PER_FRAME
+            if packet.pts != expected or packet.dts != packet.pts:
+                raise EpisodeError(
+                    episode, f"frame {k}: pts {packet.pts} dts {packet.dts}, expected both {expected} "
+                    "(constant 30 fps, no B-frames)", path)
+            if packet.is_keyframe != (k % layout.GOP == 0):
+                what = "a keyframe" if packet.is_keyframe else "not a keyframe"
+                raise EpisodeError(episode, f"frame {k} is {what}; expected keyframes exactly every "
+                                            f"{layout.GOP} frames", path)
+        if k + 1 != num_steps:
+            raise EpisodeError(episode, f"{k + 1} video frames, {num_steps} state rows", path)
+        source.seek(0)
+        head = source.read(64 * 1024)
+    moov, mdat = head.find(b"moov"), head.find(b"mdat")
+    if moov < 0 or (0 <= mdat < moov):
+        raise EpisodeError(episode, "moov atom is not at the front (expected +faststart)", path)

@@ -1,4 +1,5 @@
-"""Write and verify the stacked training-cache MP4: H.264, GOP 30, no B-frames, time base 1/15360, +faststart."""
+"""Write the stacked training-cache MP4: H.264, GOP 30, no B-frames, time base 1/15360, +faststart (its verifier,
+`verify_cache_video`, is in `abc_core.video.cache`)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,6 @@ import av
 import numpy as np
 
 from abc_core import layout
-from abc_core.episode import EpisodeError
-from abc_core.video.storage import open_source
 
 X264_PARAMS = f"keyint={layout.GOP}:min-keyint={layout.GOP}:scenecut=0:bframes=0:open-gop=0"
 
@@ -79,42 +78,3 @@ def encode_video(frames: Iterable[np.ndarray], path: Path, settings: EncoderSett
         for image in frames:
             writer.write(image)
     return writer.count
-
-
-def verify_cache_video(uri: str | Path, num_steps: int, episode: str, *, client=None) -> None:
-    """Read the packets of a cache MP4 and raise `EpisodeError` unless it has the ABC layout exactly:
-    `num_steps` frames, pts = 512·k in time base 1/15360, keyframes at k % 30 == 0 and nowhere else,
-    decode order == presentation order (no B-frames), and the moov atom ahead of the media data."""
-    path = str(uri)
-    source = open_source(uri, client=client)
-    try:
-        container = av.open(source, format="mp4")
-    except av.FFmpegError as e:
-        source.close()
-        raise EpisodeError(episode, f"cannot open video: {e}", path) from e
-    with source, container:
-        if not container.streams.video:
-            raise EpisodeError(episode, "no video stream", path)
-        stream = container.streams.video[0]
-        if stream.time_base != Fraction(1, layout.MP4_TIME_BASE):
-            raise EpisodeError(episode, f"time base {stream.time_base}, expected 1/{layout.MP4_TIME_BASE}", path)
-        if stream.codec_context.name != "h264":
-            raise EpisodeError(episode, f"codec {stream.codec_context.name}, expected h264", path)
-        k = -1
-        for k, packet in enumerate(p for p in container.demux(stream) if p.size):
-            expected = k * layout.PTS_PER_FRAME
-            if packet.pts != expected or packet.dts != packet.pts:
-                raise EpisodeError(
-                    episode, f"frame {k}: pts {packet.pts} dts {packet.dts}, expected both {expected} "
-                    "(constant 30 fps, no B-frames)", path)
-            if packet.is_keyframe != (k % layout.GOP == 0):
-                what = "a keyframe" if packet.is_keyframe else "not a keyframe"
-                raise EpisodeError(episode, f"frame {k} is {what}; expected keyframes exactly every "
-                                            f"{layout.GOP} frames", path)
-        if k + 1 != num_steps:
-            raise EpisodeError(episode, f"{k + 1} video frames, {num_steps} state rows", path)
-        source.seek(0)
-        head = source.read(64 * 1024)
-    moov, mdat = head.find(b"moov"), head.find(b"mdat")
-    if moov < 0 or (0 <= mdat < moov):
-        raise EpisodeError(episode, "moov atom is not at the front (expected +faststart)", path)

@@ -54,11 +54,6 @@ def min_jerk(s: float) -> float:
     return s * s * s * (10 - 15 * s + 6 * s * s)
 
 
-def top_down(yaw: float) -> mink.SO3:
-    """Tool pointing straight down, its closing axis turned `yaw` from world y."""
-    return mink.SO3.from_z_radians(yaw) @ mink.SO3.from_y_radians(np.pi)
-
-
 def across(axis: np.ndarray, approach: np.ndarray) -> mink.SO3:
     """A tool rotation that approaches along `approach` and closes across `axis` (a long object's direction)."""
     z = approach / np.linalg.norm(approach)

@@ -1,0 +1,113 @@
+"""Training settings are declared once (`abc_core.train.config`): the CLI options of `abc train | finetune | dagger`
+and the `train` parameter of the pretrain, finetune and dagger-round flows are made from the dataclass, and each
+recipe fills what a run leaves out."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from abc_core.train import DaggerConfig, FinetuneConfig, TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_a_recipe_fills_what_a_flow_run_leaves_out_and_refuses_what_no_setting_is():
+    from flows.dagger_round import dagger_round
+    from flows.finetune import finetune
+    from flows.pretrain import pretrain
+
+    assert (TrainConfig().lr, FinetuneConfig().lr, DaggerConfig().lr) == (1e-4, 1e-5, 1e-5)
+    assert FinetuneConfig().warmup_steps == TrainConfig().warmup_steps  # the rest of the recipe unchanged
+    given = {"train": {"steps": 5, "batch_size": 4}}
+    assert pretrain.validate_parameters(given)["train"] == TrainConfig(steps=5, batch_size=4)
+    tuned = finetune.validate_parameters({"checkpoint": "run/step_0000001", **given})["train"]
+    assert (tuned.steps, tuned.batch_size, tuned.lr) == (5, 4, 1e-5)
+    assert dagger_round.validate_parameters(given)["train"].keep_best == 1
+    with pytest.raises(Exception, match="stepz"):
+        pretrain.validate_parameters({"train": {"stepz": 5}})
+    with pytest.raises(Exception, match="steps 0: expected >= 1"):
+        pretrain.validate_parameters({"train": {"steps": 0}})
+
+
+PROBE = """
+import json
+import typer
+from typer.testing import CliRunner
+from prefect.utilities.callables import parameter_schema
+from abc_cli.main import app
+from abc_cli.settings import config_options
+from abc_core.train import TrainConfig
+from flows.dagger_round import dagger_round
+from flows.finetune import finetune
+from flows.pretrain import pretrain
+
+found = {}
+for command in ("train", "finetune", "dagger"):
+    found["abc " + command] = CliRunner().invoke(app, [command, "--help"], terminal_width=240).output
+probe = typer.Typer()
+
+@probe.command()
+@config_options(TrainConfig)
+def show(train: TrainConfig = TrainConfig()) -> None:
+    print("knob", train.throwaway_knob)
+
+found["given"] = CliRunner().invoke(probe, ["--throwaway-knob", "5"]).output
+for flow in (pretrain, finetune, dagger_round):
+    schema = parameter_schema(flow.fn).model_dump()
+    config = schema["properties"]["train"]["$ref"].rsplit("/", 1)[-1]
+    given = {"train": {"throwaway_knob": 3}} | ({"checkpoint": "r/step_0000001"} if flow is finetune else {})
+    found["flow " + flow.name] = {"schema": schema["definitions"][config]["properties"].get("throwaway_knob"),
+                                  "default": schema["properties"]["train"]["default"].get("throwaway_knob"),
+                                  "validated": flow.validate_parameters(given)["train"].throwaway_knob}
+print(json.dumps(found))
+"""
+
+
+def test_a_new_setting_appears_in_every_training_command_and_flow(tmp_path):
+    """Add a field to a copy of the code: `abc train`, `abc finetune`, `abc dagger` and the three flows take it."""
+    tree = tmp_path / "tree"
+    for package in ("abc_core", "abc_cli", "catalog", "tasks", "flows"):
+        shutil.copytree(ROOT / package, tree / package, ignore=shutil.ignore_patterns("__pycache__"))
+    config = tree / "abc_core" / "train" / "config.py"
+    anchor = "    seed: int = setting("
+    assert anchor in config.read_text()
+    config.write_text(config.read_text().replace(
+        anchor, '    throwaway_knob: int = setting(7, "a knob that exists only in this test")\n' + anchor))
+    env = {**os.environ, "ABC_HOME": str(tmp_path / "home"), "COLUMNS": "240", "PYTHONPATH": str(tree)}
+    out = subprocess.run([sys.executable, "-c", PROBE], cwd=tree, env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    found = json.loads(out.stdout.strip().splitlines()[-1])
+    for command in ("abc train", "abc finetune", "abc dagger"):
+        assert "--throwaway-knob" in found[command] and "a knob that exists only in this test" in found[command]
+    assert found["given"].strip() == "knob 5"
+    for flow in ("flow pretrain", "flow finetune", "flow dagger-round"):
+        assert found[flow]["schema"]["type"] == "integer" and found[flow]["default"] == 7, found[flow]
+        assert found[flow]["validated"] == 3
+
+
+def test_cli_options_carry_every_kind_of_setting_and_refuse_bad_values():
+    import typer
+    from typer.testing import CliRunner
+
+    from abc_cli.settings import config_options
+
+    probe = typer.Typer()
+
+    @probe.command()
+    @config_options(FinetuneConfig)
+    def show(train: FinetuneConfig = FinetuneConfig()) -> None:
+        print(type(train).__name__, train.lr, train.augment, train.compile, train.betas, train.cpu_budget_s)
+
+    runner = CliRunner()
+    assert runner.invoke(probe, []).output.split() == ["FinetuneConfig", "1e-05", "True", "False", "(0.9,", "0.95)",
+                                                      "None"]
+    given = runner.invoke(probe, ["--no-augment", "--compile", "--betas", "0.8", "0.9", "--cpu-budget-s", "5"])
+    assert given.output.split()[2:] == ["False", "True", "(0.8,", "0.9)", "5.0"]
+    refused = runner.invoke(probe, ["--cpu-budget-s", "-1"])
+    assert refused.exit_code == 2 and "cpu_budget_s -1.0: expected a positive number of seconds" in refused.output
