@@ -3,7 +3,8 @@
 Measured in one run and printed as tables, with the machine's load at start and end:
 1. training samples/s of the `tiny` preset on real cache episodes (synthetic recordings re-encoded by the
    pipeline at 224 px, resized to the tiny ViT's 96 px by the dataset), batch 8, with 0 and 2 DataLoader
-   workers, and the share of each step spent waiting for the batch;
+   workers, and the share of each step spent waiting for the batch; then with 1 and 2 torch threads, on an idle
+   machine and beside a second busy process (torch matmuls on 2 threads, as a second training would run);
 2. inference ms per chunk (10 Euler steps, one observation): vision features computed once and reused by
    every step, against recomputing them at every step; eager against torch.compile of the action head;
 3. per preset, parameter counts (backbone / head / total) and training FLOPs per sample (3 × the forward pass,
@@ -14,6 +15,8 @@ Measured in one run and printed as tables, with the machine's load at start and 
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -34,6 +37,7 @@ from abc_core.video.cache import CacheEpisode, write_episode
 from bench.machine import machine_load
 
 PAPER_XL = {"backbone": 0.329, "head": 0.349, "total": 0.678}
+BUSY = "import torch\ntorch.set_num_threads(2)\na = torch.randn(512, 512)\nwhile True:\n    a = (a @ a).tanh()\n"
 
 
 def cache_episodes(root: Path) -> tuple[list[EpisodeRef], object]:
@@ -70,6 +74,22 @@ def training_rate(refs, norm, workers: int, steps: int) -> tuple[float, float]:
         waited += t1 - t0
         total += t2 - t0
     return steps * 8 / total, waited / total
+
+
+def threaded_rate(refs, norm, threads: int, busy: bool, steps: int) -> float:
+    """Training samples/s with `threads` torch threads, alone or beside a busy process."""
+    other = subprocess.Popen([sys.executable, "-c", BUSY]) if busy else None
+    before = torch.get_num_threads()
+    try:
+        if other:
+            time.sleep(2)  # the other process is up and spinning
+        torch.set_num_threads(threads)
+        return training_rate(refs, norm, 0, steps)[0]
+    finally:
+        torch.set_num_threads(before)
+        if other:
+            other.kill()
+            other.wait()
 
 
 def inference_ms(policy: ABCPolicy, cached: bool, repeats: int = 5) -> float:
@@ -128,6 +148,12 @@ def main() -> None:
             rate, wait = training_rate(refs, norm, workers, args.steps)
             speed.add_row(f"training samples/s, {workers} workers (batch 8)", f"{rate:.1f}")
             speed.add_row(f"share of step time waiting for data, {workers} workers", f"{wait:.0%}")
+        for busy in (False, True):
+            for threads in (1, 2):
+                where = "beside a busy 2-thread process" if busy else "idle machine"
+                rate = threaded_rate(refs, norm, threads, busy, args.steps)
+                speed.add_row(f"training samples/s, {threads} torch thread{'s' * (threads > 1)}, {where}",
+                              f"{rate:.1f}")
     torch.manual_seed(0)
     policy = ABCPolicy(preset("tiny")).eval()
     speed.add_row("inference ms/chunk, eager, vision features cached", f"{inference_ms(policy, True):.1f}")

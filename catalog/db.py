@@ -348,6 +348,14 @@ class Catalog:
             raise KeyError(f"no checkpoint {checkpoint_id!r} in the catalog")
         return rows[0]
 
+    def run(self, run_id: str) -> dict:
+        """A training run's row: kind, parent, status, its folder, and the config and selection it started with."""
+        rows = self.rows("SELECT * FROM runs WHERE run_id = ?", [run_id])
+        if not rows:
+            raise KeyError(f"no run {run_id!r} in the catalog")
+        return rows[0] | {"config": json.loads(rows[0]["config"] or "{}"),
+                          "selection": json.loads(rows[0]["selection"] or "{}")}
+
     def kept_checkpoints(self) -> dict[str, str]:
         """Checkpoint id -> folder of every checkpoint whose files are kept, oldest first."""
         rows = self.rows("SELECT checkpoint_id, path FROM checkpoints WHERE path IS NOT NULL ORDER BY created_at")

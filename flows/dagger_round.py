@@ -27,7 +27,9 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
                  train: DaggerConfig = DaggerConfig()) -> dict:
     """`checkpoint`: where the round starts (default: the newest round's result for this task). `seed`: the
     rollouts' first seed (default: round r takes DAgger block r, so that no round replays another's placements).
-    `train`: the training settings (a partial dict is filled from the DAgger recipe)."""
+    `previous_where`, `previous_datasets`: the earlier data, as SQL (train split); by default the data the parent
+    checkpoint was trained on, drawn as its run drew it. `train`: the training settings (a partial dict is filled
+    from the DAgger recipe)."""
     plan = plan_round(checkpoint, task, episodes, seed, {"train": train.__dict__, "expert": expert,
                                                           "stall_s": stall_s, "stray_s": stray_s})
     parent = parent_checkpoint(plan["checkpoint"])
@@ -43,7 +45,7 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
     with clock("data pipeline"):
         prepare_data([str(out)], "recorder", plan["dataset"], category="pick-and-place", val_fraction=0.0,
                      image_size=image_size)
-        parts = mixture_parts(plan["dataset"], previous_where, previous_datasets)
+        parts = mixture_parts(plan["dataset"], parent.checkpoint_id, previous_where, previous_datasets)
     with clock("training"):
         new = run_training("dagger", plan["round_id"], parent.policy, train, parts, mixture=parts["weights"],
                            selection={"round": plan["number"], "dataset": plan["dataset"]}, parent=parent)["last"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import time
 from contextlib import contextmanager
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,7 @@ from abc_core.formats.source import source_path
 from abc_core.sim import DAGGER_BLOCK, DAGGER_SEED
 from abc_core.sim.env import make_env
 from abc_core.train.checkpoint import load_checkpoint
+from abc_core.train.job import TrainJob
 from abc_core.workspace import Workspace
 from catalog import Catalog
 from tasks.fanout import fan_out
@@ -98,18 +100,37 @@ def rollouts(checkpoint_path: str, task_spec: str, seeds: list[int], out: str, r
 
 
 @task(name="dagger-mixture", cache_policy=NONE)
-def mixture_parts(dataset: str, previous_where: str | None, previous_datasets: list[str] | None) -> dict:
-    """80:10:10 windows: earlier data (train split), this round's intervention segments, the rest of the round."""
+def mixture_parts(dataset: str, parent: str, previous_where: str | None, previous_datasets: list[str] | None) -> dict:
+    """80:10:10 windows: the data the parent checkpoint was trained on, drawn as its run drew it (or the train
+    split of an explicit selection), this round's intervention segments, the rest of the round."""
     catalog = Catalog(Workspace.from_env().catalog_path)
-    earlier = previous_datasets or [d for d in catalog.datasets() if d != dataset]  # earlier rounds included
-    previous = [EpisodeRef(**r) for r in catalog.select_episodes(previous_where, datasets=earlier, split="train")]
-    val = catalog.select_episodes(previous_where, datasets=earlier, split="val")
+    if previous_where or previous_datasets:
+        chosen = {"where": previous_where, "datasets": previous_datasets}
+        previous = [EpisodeRef(**r) for r in catalog.select_episodes(split="train", **chosen)]
+        val, previous_mixture = catalog.select_episodes(split="val", **chosen), None
+    else:
+        run = catalog.run(catalog.checkpoint(parent)["run_id"])
+        job_file = Path(run["run_dir"]) / "job.json"
+        if not job_file.is_file():
+            raise ValueError(f"{job_file}: the parent checkpoint's run left no job, so what it was trained on is "
+                             "unknown; name the earlier data with previous_where or previous_datasets")
+        job = TrainJob.load(job_file)
+        previous, val = job.train_episodes, [asdict(e) for e in job.val_episodes]
+        previous_mixture = job.mixture or steps_by_part(previous)
     round_rows = catalog.select_episodes(datasets=[dataset])
     sources = catalog.episode_sources(dataset)
     flags = {r["episode_id"]: np.load(source_path(sources[r["episode_id"]])[0] / "interventions.npy")
              for r in round_rows}
-    parts, weights = round_parts(previous, [EpisodeRef(**r) for r in round_rows], flags)
+    parts, weights = round_parts(previous, [EpisodeRef(**r) for r in round_rows], flags, previous_mixture)
     return {"train": [r.__dict__ for r in parts], "val": val, "weights": weights}
+
+
+def steps_by_part(refs: list[EpisodeRef]) -> dict[str, float]:
+    """A run without a mixture drew every step alike: its parts weigh what steps they hold."""
+    out: dict[str, float] = {}
+    for r in refs:
+        out[r.mixture_part] = out.get(r.mixture_part, 0) + r.steps
+    return out
 
 
 @task(name="record-dagger-round", cache_policy=NONE)

@@ -2,6 +2,7 @@
 prefix handoff back to the policy."""
 
 import json
+from pathlib import Path
 
 import mink
 import numpy as np
@@ -110,7 +111,7 @@ def test_the_round_mixture_is_80_10_10_within_2_percent(tmp_path):
     assert weights == {"previous": 0.8, "interventions": 0.1, "rest": 0.1}
     data, sizes, w = datasets(parts, NormStats.load(norm), DataConfig(image_size=32), weights)
     stream = iter(BatchStream(sizes, w, 100, 0, seed=3, rank=0, world=1))
-    picks = np.concatenate([next(stream) for _ in range(100)])  # 10,000 samples
+    picks = np.array([index for _ in range(100) for _, index in next(stream)])  # 10,000 samples
     bounds = np.cumsum([0, *sizes])
     names = sorted({p.part for p in parts})  # datasets() orders the parts by name
     shares = {n: np.mean((picks >= bounds[i]) & (picks < bounds[i + 1])) for i, n in enumerate(names)}
@@ -129,7 +130,7 @@ def test_one_tiny_round_updates_the_catalog_and_trains_a_child(workspace, tmp_pa
     from abc_core.data.dataset import EpisodeRef
     from abc_core.formats import synthetic
     from abc_core.sim import DAGGER_BLOCK, DAGGER_SEED, EVAL_SEED
-    from abc_core.train import train
+    from abc_core.train import TrainJob, train
     from catalog import Catalog
     from flows.dagger_round import dagger_round
     from flows.prepare_data import prepare_data
@@ -154,6 +155,13 @@ def test_one_tiny_round_updates_the_catalog_and_trains_a_child(workspace, tmp_pa
     episodes = catalog.rows("SELECT status FROM episodes WHERE dataset = ?", [row["dataset"]])
     assert [e["status"] for e in episodes] == ["indexed", "indexed"]
     assert json.loads(stored["mixture"]) == {"previous": 0.8, "interventions": 0.1, "rest": 0.1}
+    # by default the earlier data is the parent's own training set
+    def trained_on(run_id):
+        return TrainJob.load(Path(catalog.run(run_id)["run_dir"]) / "job.json")
+
+    earlier = {(e.episode_id, e.start, e.stop) for e in trained_on(row["round_id"]).train_episodes
+               if e.part == "previous"}
+    assert earlier == {(e.episode_id, e.start, e.stop) for e in trained_on("base").train_episodes}
     again = dagger_round("base/step_0000002", episodes=2, train=tiny, eval_trials=1, eval_seconds=1.0, stall_s=1.0,
                          image_size=64)
     assert again["round_id"] == row["round_id"]  # a rerun resumes the same round
@@ -163,6 +171,12 @@ def test_one_tiny_round_updates_the_catalog_and_trains_a_child(workspace, tmp_pa
     second = dagger_round(episodes=1, train=tiny, eval_trials=1, eval_seconds=1.0, stall_s=1.0,
                           image_size=64)  # from the last round's checkpoint
     assert second["round"] == 2 and second["parent_checkpoint"] == row["new_checkpoint"]
+    # its earlier data is what round 1 trained on, drawn as round 1 drew it: round 1's own interventions keep
+    # their upweighting inside the 80 %
+    mixture = json.loads(catalog.rows("SELECT mixture FROM dagger_rounds WHERE round = 2")[0]["mixture"])
+    assert mixture == pytest.approx({"previous/previous": 0.64, "previous/interventions": 0.08,
+                                     "previous/rest": 0.08, "interventions": 0.1, "rest": 0.1})
+    assert json.loads(stored["mixture"]) == trained_on(row["round_id"]).mixture
     recorded = catalog.rows("SELECT dataset, episode_id FROM episodes WHERE dataset LIKE 'dagger-%' ORDER BY ALL")
     assert [(r["dataset"], r["episode_id"]) for r in recorded] == [
         (row["dataset"], f"{row['round_id']}-seed{DAGGER_SEED:05d}"),

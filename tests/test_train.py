@@ -199,7 +199,7 @@ def test_mixture_weights_decide_what_is_trained_on(cache):
     refs, norm = cache
     data, sizes, w = datasets(refs, NormStats.load(norm), DataConfig(image_size=32), {"synth": 0.8, "other": 0.2})
     stream = iter(BatchStream(sizes, w, 100, 0, seed=0, rank=0, world=1))
-    picks = np.concatenate([next(stream) for _ in range(100)])
+    picks = np.array([index for _ in range(100) for _, index in next(stream)])  # (epoch, index) pairs
     other_start = sizes[0]  # datasets are sorted by name: "other" first
     share_other = np.mean(picks < other_start)
     assert abs(share_other - 0.2) < 0.02

@@ -19,16 +19,26 @@ def runs(flags: np.ndarray, value: bool) -> list[tuple[int, int]]:
     return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
 
 
-def round_parts(previous: list[EpisodeRef], round_refs: list[EpisodeRef], flags: dict[str, np.ndarray]
-                ) -> tuple[list[EpisodeRef], dict[str, float]]:
+def round_parts(previous: list[EpisodeRef], round_refs: list[EpisodeRef], flags: dict[str, np.ndarray],
+                previous_mixture: dict[str, float] | None = None) -> tuple[list[EpisodeRef], dict[str, float]]:
     """The three parts as one list of windows (`part` names each one's part) and the weights of the parts that
-    have any steps (renormalized when one is empty, e.g. a round without interventions)."""
-    parts = [replace(r, part="previous") for r in previous]
+    have any steps (renormalized when one is empty, e.g. a round without interventions). `previous_mixture`: how
+    the policy's own training drew its parts (by `EpisodeRef.mixture_part`); the previous data's 80 % keeps that
+    split, so an earlier round's intervention segments keep their upweighting. Without it, or with one part, the
+    previous data is one part."""
+    if previous_mixture and len(previous_mixture) > 1:
+        parts = [replace(r, part=f"previous/{r.mixture_part}") for r in previous]
+        total = sum(previous_mixture.values())
+        earlier = {f"previous/{k}": WEIGHTS["previous"] * v / total for k, v in previous_mixture.items()}
+    else:
+        parts = [replace(r, part="previous") for r in previous]
+        earlier = {"previous": WEIGHTS["previous"]}
     for ref in round_refs:
         episode_flags = flags[ref.episode_id]
         for part, value in (("interventions", True), ("rest", False)):
             parts += [replace(ref, part=part, start=a, stop=b) for a, b in runs(episode_flags, value)]
     present = {p.part for p in parts}
-    weights = {k: v for k, v in WEIGHTS.items() if k in present}
+    weights = {k: v for k, v in (earlier | {k: WEIGHTS[k] for k in ("interventions", "rest")}).items()
+               if k in present}
     total = sum(weights.values())
     return parts, {k: v / total for k, v in weights.items()}

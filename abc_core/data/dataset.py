@@ -32,7 +32,10 @@ class EpisodeRef:
     prompt: str = ""
     operator_id: str | None = None
     subtasks: tuple[tuple[int, int, str], ...] = ()
-    start: int = 0  #: a window of the episode's steps [start, stop) to sample from (DAgger's segments)
+    #: a window of the episode's steps [start, stop) to sample from (DAgger's segments); a chunk ends with its
+    #: window: steps past `stop` repeat the last action and are flagged as padding, so a chunk drawn from an
+    #: intervention never runs on into the policy's own actions
+    start: int = 0
     stop: int | None = None
     part: str | None = None  #: the training mixture's part it is drawn in (default: its dataset)
 
@@ -91,22 +94,29 @@ class ChunkDataset(Dataset):
         return sa
 
     def __getitem__(self, index: int) -> dict:
-        ep, k = self.locate(int(index))
+        return self.sample(int(index), epoch=0)
+
+    def sample(self, index: int, epoch: int) -> dict:
+        """Sample `index` as drawn in `epoch`: the augmentation is seeded by (seed, epoch, index), so a sample
+        looks different every time the training order comes round to it."""
+        ep, k = self.locate(index)
         sa = self._states_actions(ep)
-        rows = np.minimum(np.arange(k, k + self.config.chunk), len(sa) - 1)
+        end = len(sa) if ep.stop is None else min(ep.stop, len(sa))
+        steps = np.arange(k, k + self.config.chunk)
+        rows = np.minimum(steps, end - 1)
         views = {role: frames[0] for role, frames in POOL.get(ep.cache_uri).frames([k]).items()}
         size = self.config.image_size
         if next(iter(views.values())).shape[0] != size:
             views = {r: cv2.resize(v, (size, size), interpolation=cv2.INTER_AREA) for r, v in views.items()}
         if self.config.augment is not None:
-            views = augment_views(views, np.random.default_rng([self.config.seed, int(index)]), self.config.augment)
+            views = augment_views(views, np.random.default_rng([self.config.seed, epoch, index]), self.config.augment)
         images = np.stack([views[r] for r in layout.CAMERA_ROLES]).transpose(0, 3, 1, 2)  # (3 cams, C, H, W)
         d = layout.DIM
         return {
             "images": torch.from_numpy(np.ascontiguousarray(images)),
             "state": torch.from_numpy(self.norm.state.normalize(sa[k, :d]).astype(np.float32)),
             "actions": torch.from_numpy(self.norm.actions.normalize(sa[rows, d:]).astype(np.float32)),
-            "action_is_pad": torch.from_numpy(np.arange(k, k + self.config.chunk) >= len(sa)),
+            "action_is_pad": torch.from_numpy(steps >= end),
             "prompt": ep.prompt,
             "operator_id": ep.operator_id or "",
             "subtask": ep.subtask_at(k),

@@ -12,6 +12,9 @@ import numpy as np
 from abc_core import layout
 
 EPS = 1e-6
+#: The smallest spread a dimension is scaled by (rad, or gripper fraction). A dimension that never moves in the
+#: data (one arm idle throughout) has a std near 0: dividing by it would turn a 1e-4 drift into z = 100.
+STD_FLOOR = 1e-3
 #: Rows kept per episode for the quantiles, so memory stays bounded at any dataset size.
 QUANTILE_ROWS = 2000
 
@@ -23,11 +26,21 @@ class Stats:
     q01: np.ndarray
     q99: np.ndarray
 
+    @property
+    def scale(self) -> np.ndarray:
+        """What a dimension is divided by: its std, floored at STD_FLOOR."""
+        return np.maximum(self.std, STD_FLOOR) + EPS
+
+    @property
+    def near_constant(self) -> np.ndarray:
+        """(D,) bool: dimensions that barely move in the data (std below the floor)."""
+        return self.std < STD_FLOOR
+
     def normalize(self, x: np.ndarray) -> np.ndarray:
-        return (x - self.mean) / (self.std + EPS)
+        return (x - self.mean) / self.scale
 
     def unnormalize(self, z: np.ndarray) -> np.ndarray:
-        return z * (self.std + EPS) + self.mean
+        return z * self.scale + self.mean
 
     def to_json(self) -> dict:
         return {k: getattr(self, k).tolist() for k in ("mean", "std", "q01", "q99")}

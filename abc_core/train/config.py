@@ -23,7 +23,8 @@ class TrainConfig:
     batch_size: int = setting(32, "samples per optimizer step, over all ranks and accumulation micro-batches")
     lr: float = setting(1e-4, "peak learning rate")
     warmup_steps: int = setting(1000, "linear warmup steps, then constant")
-    vision_lr_scale: float = setting(0.1, "the vision encoder's learning rate as a multiple of lr")
+    vision_lr_scale: float | None = setting(None, "the vision encoder's learning rate as a multiple of lr; none: 0.1 "
+                                                  "from pretrained weights, 1.0 from random ones")
     weight_decay: float = setting(0.01, "AdamW weight decay (not on biases and norms)")
     betas: tuple[float, float] = setting((0.9, 0.95), "AdamW betas")
     grad_clip: float = setting(10.0, "gradient-norm clip")
@@ -37,6 +38,8 @@ class TrainConfig:
     val_batches: int = setting(4, "batches per offline evaluation")
     log_every: int = setting(10, "steps between train-loss logs")
     loader_workers: int = setting(0, "DataLoader worker processes per rank")
+    threads: int | None = setting(None, "torch threads per rank; none: the rank's share of the cores, less one "
+                                        "per loader worker (each decodes on a core of its own)")
     augment: bool = setting(True, "ABC's image augmentations")
     seed: int = setting(0, "seed of the data order and every random draw")
     device: str = setting("auto", "auto (CUDA when available), cpu, cuda, cuda:N")
@@ -52,6 +55,8 @@ class TrainConfig:
             raise ValueError(f"precision {self.precision!r}: expected auto, bf16 or fp32")
         if self.loader_workers < 0 or self.warmup_steps < 0:
             raise ValueError("loader_workers and warmup_steps must be >= 0")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads {self.threads}: expected >= 1")
         object.__setattr__(self, "betas", tuple(self.betas))  # JSON and Prefect hand it over as a list
 
 

@@ -7,6 +7,7 @@ checkpoint left off: weights, optimizer, scheduler, RNG states and the position 
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import os
@@ -26,10 +27,11 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import ConcatDataset, DataLoader, Sampler
 from tqdm import tqdm
 
+from abc_core import layout
 from abc_core.data.augment import AugmentConfig
 from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef
 from abc_core.data.mixture import MixtureSampler, normalize_weights
-from abc_core.data.norm import NormStats
+from abc_core.data.norm import STD_FLOOR, NormStats
 from abc_core.models.policy import ABCPolicy, build_policy
 from abc_core.plots import pyplot, save_png
 from abc_core.train.checkpoint import latest, load_checkpoint, save_checkpoint, step_dir
@@ -56,9 +58,19 @@ class RunRecorder(Protocol):
     def finish_run(self, run_id: str) -> None: ...
 
 
-class BatchStream(Sampler[list[int]]):
-    """This rank's micro-batches from an endless, seeded order of samples (epoch after epoch of the mixture's
-    draws), starting at global micro-batch `start`: the data position a resume continues from."""
+class Mixture(ConcatDataset):
+    """The training set's parts as one dataset whose samples are addressed as (epoch, index), so that a sample's
+    augmentation differs from one epoch to the next."""
+
+    def __getitem__(self, key: tuple[int, int] | int) -> dict:
+        epoch, index = key if isinstance(key, tuple) else (0, key)
+        part = bisect.bisect_right(self.cumulative_sizes, index)
+        return self.datasets[part].sample(index - (self.cumulative_sizes[part - 1] if part else 0), epoch)
+
+
+class BatchStream(Sampler[list[tuple[int, int]]]):
+    """This rank's micro-batches of (epoch, index) from an endless, seeded order of samples (epoch after epoch of
+    the mixture's draws), starting at global micro-batch `start`: the data position a resume continues from."""
 
     def __init__(self, sizes: list[int], weights: list[float], micro_batch: int, start: int, seed: int, rank: int,
                  world: int):
@@ -71,7 +83,7 @@ class BatchStream(Sampler[list[int]]):
         sampler.set_epoch(epoch)
         return sampler.global_order()[: self.epoch_len]
 
-    def __iter__(self) -> Iterator[list[int]]:
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
         per_rank = self.micro_batch // self.world
         epoch, cache = -1, None
         g = self.start
@@ -82,7 +94,7 @@ class BatchStream(Sampler[list[int]]):
                 if k // self.epoch_len != epoch:
                     epoch = k // self.epoch_len
                     cache = self.order(epoch)
-                picks.append(int(cache[k % self.epoch_len]))
+                picks.append((epoch, int(cache[k % self.epoch_len])))
             yield picks
             g += 1
 
@@ -98,6 +110,16 @@ def distributed() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")), world
 
 
+def training_threads(cfg: TrainConfig) -> int:
+    """Torch threads of one rank: as set, else its share of the cores this process may run on (torchrun's local
+    ranks split them), less one per DataLoader worker. Oversubscribed threads spin against each other: two
+    processes of 2 threads each on 2 cores ran 20-25x slower than with 1 thread each."""
+    if cfg.threads:
+        return cfg.threads
+    ranks_here = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    return max(1, len(os.sched_getaffinity(0)) // ranks_here - cfg.loader_workers)
+
+
 def pick_device(cfg: TrainConfig, local_rank: int) -> torch.device:
     if cfg.device == "auto":
         return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
@@ -110,13 +132,22 @@ def autocast(cfg: TrainConfig, device: torch.device):
     return torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else nullcontext()
 
 
+def vision_lr_scale(cfg: TrainConfig, policy: ABCPolicy) -> float:
+    """The vision encoder's LR multiple: as set, else 0.1 for pretrained weights (ABC's value for DINOv3) and
+    1.0 for an encoder that starts from random weights, which has everything to learn."""
+    if cfg.vision_lr_scale is not None:
+        return cfg.vision_lr_scale
+    return 0.1 if policy.config.vision_weights else 1.0
+
+
 def param_groups(policy: ABCPolicy, cfg: TrainConfig) -> list[dict]:
-    """Vision encoder at lr × vision_lr_scale; no weight decay on biases, norms and embeddings (1-D tensors)."""
+    """Vision encoder at lr × `vision_lr_scale`; no weight decay on biases, norms and embeddings (1-D tensors)."""
     groups: dict[tuple[bool, bool], list] = {}
     for name, p in policy.named_parameters():
         if p.requires_grad:
             groups.setdefault((name.startswith("vision."), p.ndim >= 2), []).append(p)
-    return [{"params": ps, "lr": cfg.lr * (cfg.vision_lr_scale if vision else 1.0),
+    scale = vision_lr_scale(cfg, policy)
+    return [{"params": ps, "lr": cfg.lr * (scale if vision else 1.0),
              "weight_decay": cfg.weight_decay if decay else 0.0, "name": f"{'vision' if vision else 'head'}"}
             for (vision, decay), ps in groups.items()]
 
@@ -126,7 +157,7 @@ def to_device(batch: dict, device: torch.device) -> dict:
 
 
 def datasets(episodes: list[EpisodeRef], norm: NormStats, config: DataConfig,
-             mixture: dict[str, float] | None) -> tuple[ConcatDataset, list[int], list[float]]:
+             mixture: dict[str, float] | None) -> tuple[Mixture, list[int], list[float]]:
     """The training set as one dataset per mixture part (by default each source dataset is one), with the
     mixture's weights (default: by steps)."""
     names = sorted({e.mixture_part for e in episodes})
@@ -139,14 +170,16 @@ def datasets(episodes: list[EpisodeRef], norm: NormStats, config: DataConfig,
         w = normalize_weights({n: mixture.get(n, 0.0) for n in names})
     else:
         w = normalize_weights(dict(zip(names, sizes, strict=True)))
-    return ConcatDataset(parts), sizes, [w[n] for n in names]
+    return Mixture(parts), sizes, [w[n] for n in names]
 
 
 @torch.no_grad()
 def evaluate(policy: ABCPolicy, data: ChunkDataset, cfg: TrainConfig, device: torch.device) -> dict[str, float]:
     """val loss (the training loss on held-out steps, fixed noise) and val action error (mean L2 over the chunk
-    between 10-step samples without a prefix and the true actions, in normalized units)."""
+    between 10-step samples without a prefix and the true actions, in normalized units, over the action dimensions
+    that move in the data: a near-constant one says nothing of the policy)."""
     policy.eval()
+    moving = torch.from_numpy(~data.norm.actions.near_constant).to(device)
     size = max(1, cfg.batch_size // max(1, cfg.accumulate))
     picks = np.linspace(0, len(data) - 1, min(len(data), size * cfg.val_batches)).astype(int)
     generator = torch.Generator().manual_seed(VAL_NOISE_SEED)
@@ -159,7 +192,7 @@ def evaluate(policy: ABCPolicy, data: ChunkDataset, cfg: TrainConfig, device: to
             cond = policy.encode(batch["images"], batch["state"], list(batch["prompt"]))
             sampled = policy.sample(cond, generator=generator).float()
         valid = ~batch["action_is_pad"]
-        l2 = (sampled - batch["actions"]).norm(dim=-1)
+        l2 = ((sampled - batch["actions"]) * moving).norm(dim=-1)
         errors.append((l2 * valid).sum().item())
         weights.append(valid.sum().item())
     policy.train()
@@ -198,6 +231,7 @@ class Trainer:
                              f"divisible by {self.world} ranks")
         self.micro_batch = micro
         self.recorder = recorder if self.main else None
+        self.threads = training_threads(self.cfg)
 
     # -- state --------------------------------------------------------------------------------------------------
     def _build(self) -> None:
@@ -249,9 +283,24 @@ class Trainer:
 
     # -- the loop -----------------------------------------------------------------------------------------------
     def run(self) -> dict:
+        """Train with this rank's share of the cores (`training_threads`), and give the process its threads back."""
+        before = torch.get_num_threads()
+        torch.set_num_threads(self.threads)
+        try:
+            return self._run()
+        finally:
+            torch.set_num_threads(before)
+
+    def _run(self) -> dict:
         cfg, job = self.cfg, self.job
         self._build()
         norm = NormStats.load(Path(job.norm_stats))
+        idle = [layout.JOINT_NAMES[i] for i in np.flatnonzero(norm.actions.near_constant)]
+        if idle and self.main:
+            log.warning("%s: action dimensions that barely move in the data (std < %g), normalized at that "
+                        "floor and left out of val action error: %s", job.run_id, STD_FLOOR, ", ".join(idle))
+        applied = {"threads": self.threads, "vision_lr_scale": vision_lr_scale(cfg, self.policy),
+                   "near_constant_actions": idle}
         size = self.policy.config.vision.image_size
         train_set, sizes, weights = datasets(job.train_episodes, norm, DataConfig(
             image_size=size, augment=AugmentConfig() if cfg.augment else None, seed=cfg.seed), job.mixture)
@@ -259,10 +308,12 @@ class Trainer:
         stream = BatchStream(sizes, weights, self.micro_batch, self.position, cfg.seed, self.rank, self.world)
         extra = {"persistent_workers": True, "multiprocessing_context": "forkserver"} if cfg.loader_workers else {}
         batches = iter(DataLoader(train_set, batch_sampler=stream, num_workers=cfg.loader_workers, **extra))
+        if self.main:  # the run folder says what it trains on: a DAgger round continues from it
+            job.save(self.run_dir / "job.json")
         if self.recorder:
             self.recorder.record_run(job.run_id, job.kind, job.to_json() | {"train_episodes": len(
-                job.train_episodes), "val_episodes": len(job.val_episodes)}, str(self.run_dir), job.parent,
-                job.selection | {"mixture": job.mixture})
+                job.train_episodes), "val_episodes": len(job.val_episodes), "applied": applied}, str(self.run_dir),
+                job.parent, job.selection | {"mixture": job.mixture})
         writer = None
         if self.main:
             from torch.utils.tensorboard import SummaryWriter
@@ -303,7 +354,8 @@ class Trainer:
             if last or (cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0):
                 self._checkpoint()
         bar.close()
-        summary = {"run_id": job.run_id, "step": self.step, "best": self.best[0]["id"] if self.best else None,
+        summary = {"run_id": job.run_id, "step": self.step, "applied": applied,
+                   "best": self.best[0]["id"] if self.best else None,
                    "last": f"{job.run_id}/step_{self.step:07d}", "metrics": self.history[-1] if self.history else {}}
         if self.main:
             writer.close()

@@ -1,0 +1,118 @@
+"""What the training recipe does on a CPU: each rank takes its share of the cores, a vision encoder from random
+weights learns at the full LR, augmentation changes from epoch to epoch, a dimension that never moves cannot blow
+up normalization, and a chunk ends with its window."""
+
+import json
+import os
+from dataclasses import replace
+
+import numpy as np
+import torch
+from test_train import MICRO, cache, job  # noqa: F401 - cache is a fixture
+
+from abc_core import layout
+from abc_core.data.augment import AugmentConfig
+from abc_core.data.dataset import ChunkDataset, DataConfig
+from abc_core.data.norm import STD_FLOOR, NormStats, Stats
+from abc_core.models.policy import build_policy
+from abc_core.train import TrainConfig, train
+from abc_core.train.loop import param_groups, training_threads
+
+CORES = len(os.sched_getaffinity(0))
+
+
+class ThreadWatch:
+    """A RunRecorder that notes the torch threads in force whenever the run reports its metrics."""
+
+    def __init__(self):
+        self.threads: set[int] = set()
+        self.config: dict = {}
+
+    def record_run(self, run_id, kind, config, run_dir, parent, selection):
+        self.config = config
+
+    def record_metrics(self, run_id, step, metrics):
+        self.threads.add(torch.get_num_threads())
+
+    def record_checkpoint(self, *args):
+        pass
+
+    def prune_checkpoint(self, checkpoint_id):
+        pass
+
+    def finish_run(self, run_id):
+        pass
+
+
+def test_a_rank_trains_with_its_share_of_the_cores_and_gives_the_threads_back(tmp_path, cache, monkeypatch):  # noqa: F811
+    assert training_threads(TrainConfig()) == CORES
+    assert training_threads(TrainConfig(loader_workers=1)) == max(1, CORES - 1)
+    assert training_threads(TrainConfig(threads=3)) == 3
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", str(2 * CORES))  # more ranks here than cores: one thread each
+    assert training_threads(TrainConfig()) == 1
+    monkeypatch.delenv("LOCAL_WORLD_SIZE")
+
+    torch.set_num_threads(CORES + 3)
+    watch = ThreadWatch()
+    summary = train(job(tmp_path, cache, "threads", steps=2, threads=1), progress=False, recorder=watch)
+    assert watch.threads == {1} and summary["applied"]["threads"] == 1
+    assert watch.config["applied"]["threads"] == 1  # recorded with the run
+    assert torch.get_num_threads() == CORES + 3  # the process has its own setting back
+
+
+def test_the_vision_lr_scale_follows_where_the_encoder_starts():
+    policy = build_policy(MICRO)
+
+    def vision_lr(config):
+        return next(g["lr"] for g in param_groups(policy, config) if g["name"] == "vision")
+
+    assert vision_lr(TrainConfig(lr=1e-3)) == 1e-3  # random weights: everything to learn
+    policy.config = replace(policy.config, vision_weights="dinov3.safetensors")
+    assert vision_lr(TrainConfig(lr=1e-3)) == 1e-3 * 0.1  # pretrained: ABC's 0.1
+    assert vision_lr(TrainConfig(lr=1e-3, vision_lr_scale=0.5)) == 1e-3 * 0.5  # as set
+
+
+def test_augmentation_changes_from_epoch_to_epoch_and_repeats_within_one(cache):  # noqa: F811
+    refs, norm = cache
+    data = ChunkDataset(refs, NormStats.load(norm), DataConfig(image_size=32, augment=AugmentConfig(), seed=5))
+    first, again, later = data.sample(7, 0), data.sample(7, 0), data.sample(7, 1)
+    assert torch.equal(first["images"], again["images"])
+    assert not torch.equal(first["images"], later["images"])
+    assert torch.equal(first["actions"], later["actions"])  # only the images are augmented
+
+
+def test_a_dimension_that_never_moves_is_normalized_at_the_floor_and_flagged():
+    std = np.full(layout.DIM, 0.5)
+    std[7:] = 5e-8  # the right arm idle throughout, as in one-bottle data
+    stats = Stats(np.zeros(layout.DIM), std, np.zeros(layout.DIM), np.zeros(layout.DIM))
+    drift = np.full(layout.DIM, 1e-4)
+    z = stats.normalize(drift)
+    assert np.allclose(z[7:], 1e-4 / STD_FLOOR, rtol=1e-3) and np.allclose(z[:7], 2e-4)  # z = 0.1, not 2000
+    assert np.allclose(stats.unnormalize(z), drift)
+    assert stats.near_constant.tolist() == [False] * 7 + [True] * 7
+
+
+def test_a_run_flags_idle_dimensions_and_leaves_them_out_of_val_action_error(tmp_path, cache):  # noqa: F811
+    refs, norm_path = cache
+    stats = json.loads(norm_path.read_text())
+    stats["norm_stats"]["actions"]["std"][7:] = [0.0] * 7  # as if the right arm never moved
+    idle = tmp_path / "norm_stats.json"
+    idle.write_text(json.dumps(stats))
+    summary = train(replace(job(tmp_path, (refs, idle), "idle", steps=2, eval_every=2), norm_stats=str(idle)),
+                    progress=False)
+    assert summary["applied"]["near_constant_actions"] == list(layout.JOINT_NAMES[7:])
+    assert np.isfinite(summary["metrics"]["val_action_error"]) and np.isfinite(summary["metrics"]["train_loss"])
+
+
+def test_a_chunk_ends_with_its_window(cache):  # noqa: F811
+    refs, norm = cache
+    window = replace(refs[0], start=4, stop=10)  # e.g. an intervention segment
+    data = ChunkDataset([window], NormStats.load(norm), DataConfig(image_size=32))
+    assert len(data) == 6
+    sample = data[1]  # step 5: 5 actions inside the window, the rest past its end
+    pad = sample["action_is_pad"].numpy()
+    assert sample["step"] == 5 and not pad[:5].any() and pad[5:].all()
+    actions = sample["actions"].numpy()
+    assert np.allclose(actions[5:], actions[4])  # the window's last action repeats, flagged as padding
+    whole = ChunkDataset([refs[0]], NormStats.load(norm), DataConfig(image_size=32))[5]
+    assert not whole["action_is_pad"][:10].any()  # the same step without a window runs on
