@@ -141,7 +141,8 @@ def main() -> None:
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     summary = train(TrainJob.load(args.job), progress=False, recorder=Catalog(Path(args.catalog)))
-    print(json.dumps(summary))
+    if os.environ.get("RANK", "0") == "0":  # one summary line, rank 0's: every rank's would interleave
+        print(json.dumps(summary), flush=True)
 
 
 if __name__ == "__main__":

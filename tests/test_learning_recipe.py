@@ -116,3 +116,27 @@ def test_a_chunk_ends_with_its_window(cache):  # noqa: F811
     assert np.allclose(actions[5:], actions[4])  # the window's last action repeats, flagged as padding
     whole = ChunkDataset([refs[0]], NormStats.load(norm), DataConfig(image_size=32))[5]
     assert not whole["action_is_pad"][:10].any()  # the same step without a window runs on
+
+
+def test_the_moving_average_follows_the_weights_and_is_what_a_checkpoint_loads(tmp_path, cache):  # noqa: F811
+    from safetensors.torch import load_file
+
+    from abc_core.train import load_checkpoint
+    from abc_core.train.loop import Trainer
+
+    trainer = Trainer(job(tmp_path, cache, "ema", steps=4, checkpoint_every=4, ema_decay=0.5), progress=False)
+    trainer.run()
+    folder = tmp_path / "ema" / "checkpoints" / "step_0000004"
+    trained, averaged = load_file(str(folder / "model.safetensors")), load_file(str(folder / "ema.safetensors"))
+    name = next(k for k in trained if k.startswith("head.") and trained[k].ndim == 2)
+    assert not torch.equal(trained[name], averaged[name])  # the average lags the weights
+    assert torch.equal(trainer.ema.module.state_dict()[name], averaged[name])
+    ema_policy = load_checkpoint(folder).policy.state_dict()
+    assert torch.equal(ema_policy[name], averaged[name])  # evaluation and serving load the average
+    assert torch.equal(load_checkpoint(folder, weights="trained").policy.state_dict()[name], trained[name])
+    # without EMA a checkpoint holds the trained weights only, and loads them
+    train(job(tmp_path, cache, "plain", steps=2, ema_decay=None), progress=False)
+    plain = tmp_path / "plain" / "checkpoints" / "step_0000002"
+    assert not (plain / "ema.safetensors").exists()
+    loaded = load_checkpoint(plain).policy.state_dict()[name]
+    assert torch.equal(loaded, load_file(str(plain / "model.safetensors"))[name])

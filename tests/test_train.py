@@ -63,8 +63,8 @@ def recorded(tmp_path):
     return Catalog(tmp_path / "catalog.duckdb")
 
 
-def weights(run_dir, step):
-    return load_file(str(run_dir / "checkpoints" / f"step_{step:07d}" / "model.safetensors"))
+def weights(run_dir, step, name="model.safetensors"):
+    return load_file(str(run_dir / "checkpoints" / f"step_{step:07d}" / name))
 
 
 def test_a_run_records_checkpoints_metrics_and_curves(tmp_path, cache):
@@ -107,8 +107,9 @@ def test_resume_after_a_kill_is_exact(tmp_path, cache):
     assert not (tmp_path / "killed" / "summary.json").exists()  # killed mid-run, not after it finished
     train(TrainJob.load(spec), progress=False)  # the rerun resumes from the newest checkpoint it finds
 
-    a, b = weights(tmp_path / "straight", 6), weights(tmp_path / "killed", 6)
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    for name in ("model.safetensors", "ema.safetensors"):  # the trained weights and their moving average
+        a, b = weights(tmp_path / "straight", 6, name), weights(tmp_path / "killed", 6, name)
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     history = json.loads((tmp_path / "killed" / "summary.json").read_text())["metrics"]
     assert history["step"] == 6
 
@@ -168,7 +169,7 @@ def test_train_loss_falls_on_pipeline_data_and_a_checkpoint_samples_like_the_liv
         "SELECT value FROM train_metrics WHERE run_id = 'learn' AND name = 'train_loss' ORDER BY step")]
     assert np.mean(losses[-3:]) < 0.6 * losses[0], losses
     loaded = load_checkpoint(tmp_path / "learn" / "checkpoints" / "step_0000150").policy.eval()
-    live = trainer.policy.eval()
+    live = trainer.evaluated.eval()  # the moving average, which evaluation and serving use
     images = torch.randint(0, 255, (2, 3, 3, 32, 32), dtype=torch.uint8)
     state = torch.randn(2, 14)
     with torch.no_grad():

@@ -4,6 +4,7 @@ abc_core.train JOB.json` runs it with DDP."""
 import argparse
 import json
 import logging
+import os
 
 from abc_core.train import TrainJob, train
 
@@ -15,7 +16,8 @@ def main() -> None:
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     summary = train(TrainJob.load(args.job), progress=not args.no_progress)
-    print(json.dumps(summary))
+    if os.environ.get("RANK", "0") == "0":  # one summary line, rank 0's: every rank's would interleave
+        print(json.dumps(summary), flush=True)
 
 
 if __name__ == "__main__":

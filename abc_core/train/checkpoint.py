@@ -1,7 +1,8 @@
 """Checkpoints: one folder per saved step, written atomically (temp folder, then rename):
 
     <run_dir>/checkpoints/step_<step>/
-        model.safetensors   the policy's weights
+        model.safetensors   the policy's weights, as the optimizer trained them (what a resume continues)
+        ema.safetensors     their moving average, where the run keeps one (what evaluation and serving load)
         config.json         policy config, run id, step, parent, metrics at this step
         norm_stats.json     the normalization the policy was trained with (what the runner must use)
         trainer.pt          optimizer, scheduler, RNG states and data position: exact resume
@@ -23,21 +24,26 @@ from safetensors.torch import load_file, save_file
 from abc_core.data.norm import NormStats
 from abc_core.models.policy import ABCPolicy, PolicyConfig, build_policy
 
+WEIGHTS = "model.safetensors"  #: the weights the optimizer trained
+EMA_WEIGHTS = "ema.safetensors"  #: their exponential moving average, where the run kept one
+
 
 def step_dir(run_dir: Path, step: int) -> Path:
     return Path(run_dir) / "checkpoints" / f"step_{step:07d}"
 
 
 def save_checkpoint(folder: Path, policy: ABCPolicy, meta: dict, norm_stats: Path, trainer: dict | None,
-                    vocabulary_from: Path | None = None) -> Path:
-    """Write a checkpoint folder atomically. A CLIP text encoder's vocabulary is copied from its weights folder,
-    or from `vocabulary_from` (the parent checkpoint, for a run continued where that folder is gone)."""
+                    vocabulary_from: Path | None = None, ema: ABCPolicy | None = None) -> Path:
+    """Write a checkpoint folder atomically: the trained weights and, given `ema`, their moving average. A CLIP
+    text encoder's vocabulary is copied from its weights folder, or from `vocabulary_from` (the parent
+    checkpoint, for a run continued where that folder is gone)."""
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{folder.name}-", dir=folder.parent))
     try:
-        state = {k: v.detach().contiguous().cpu() for k, v in policy.state_dict().items()}
-        save_file(state, str(tmp / "model.safetensors"))
+        for weights, model in ((WEIGHTS, policy), (EMA_WEIGHTS, ema)):
+            if model is not None:
+                save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}, str(tmp / weights))
         (tmp / "config.json").write_text(json.dumps({**meta, "policy": policy.config.to_json()}, indent=1))
         shutil.copyfile(norm_stats, tmp / "norm_stats.json")
         if policy.config.text_weights:
@@ -75,15 +81,20 @@ def read_policy_config(folder: str | Path) -> PolicyConfig:
     return PolicyConfig.from_json(json.loads(config_path.read_text())["policy"])
 
 
-def load_checkpoint(folder: str | Path, map_location: str = "cpu") -> Checkpoint:
-    """The policy, its norm stats and its metadata from a checkpoint folder."""
+def load_checkpoint(folder: str | Path, map_location: str = "cpu", weights: str = "ema") -> Checkpoint:
+    """The policy, its norm stats and its metadata from a checkpoint folder. `weights`: "ema", the moving average
+    where the checkpoint has one (what evaluation, serving and a finetune start from), else the trained weights;
+    "trained", the optimizer's own (what a resume continues)."""
+    if weights not in ("ema", "trained"):
+        raise ValueError(f"weights {weights!r}: expected ema or trained")
     folder = Path(folder)
     config_path = folder / "config.json"
     if not config_path.is_file():
         raise FileNotFoundError(f"{folder}: not a checkpoint (no config.json)")
     meta = json.loads(config_path.read_text())
     policy = build_policy(PolicyConfig.from_json(meta.pop("policy")), tokenizer_dir=str(folder))
-    policy.load_state_dict(load_file(str(folder / "model.safetensors"), device=map_location))
+    use = EMA_WEIGHTS if weights == "ema" and (folder / EMA_WEIGHTS).is_file() else WEIGHTS
+    policy.load_state_dict(load_file(str(folder / use), device=map_location))
     return Checkpoint(folder, policy, NormStats.load(folder / "norm_stats.json"), meta)
 
 

@@ -28,6 +28,8 @@ class TrainConfig:
     weight_decay: float = setting(0.01, "AdamW weight decay (not on biases and norms)")
     betas: tuple[float, float] = setting((0.9, 0.95), "AdamW betas")
     grad_clip: float = setting(10.0, "gradient-norm clip")
+    ema_decay: float | None = setting(0.999, "decay of the weights' moving average, which evaluation, serving and "
+                                             "finetuning use (warmed up as min(decay, (1+n)/(10+n))); none: no EMA")
     accumulate: int = setting(1, "micro-batches per optimizer step")
     precision: str = setting("auto", "auto (bf16 autocast where the device supports it), bf16 or fp32")
     compile: bool = setting(False, "torch.compile the policy")
@@ -55,6 +57,8 @@ class TrainConfig:
             raise ValueError(f"precision {self.precision!r}: expected auto, bf16 or fp32")
         if self.loader_workers < 0 or self.warmup_steps < 0:
             raise ValueError("loader_workers and warmup_steps must be >= 0")
+        if self.ema_decay is not None and not 0 < self.ema_decay < 1:
+            raise ValueError(f"ema_decay {self.ema_decay}: expected between 0 and 1 (or none)")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads {self.threads}: expected >= 1")
         object.__setattr__(self, "betas", tuple(self.betas))  # JSON and Prefect hand it over as a list

@@ -23,7 +23,9 @@ from typing import Protocol
 import numpy as np
 import torch
 import torch.distributed as dist
+from safetensors.torch import load_file
 from torch.nn.parallel import DistributedDataParallel
+from torch.optim.swa_utils import AveragedModel
 from torch.utils.data import ConcatDataset, DataLoader, Sampler
 from tqdm import tqdm
 
@@ -34,7 +36,7 @@ from abc_core.data.mixture import MixtureSampler, normalize_weights
 from abc_core.data.norm import STD_FLOOR, NormStats
 from abc_core.models.policy import ABCPolicy, build_policy
 from abc_core.plots import pyplot, save_png
-from abc_core.train.checkpoint import latest, load_checkpoint, save_checkpoint, step_dir
+from abc_core.train.checkpoint import EMA_WEIGHTS, latest, load_checkpoint, save_checkpoint, step_dir
 from abc_core.train.config import TrainConfig
 from abc_core.train.job import TrainJob
 
@@ -118,6 +120,18 @@ def training_threads(cfg: TrainConfig) -> int:
         return cfg.threads
     ranks_here = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
     return max(1, len(os.sched_getaffinity(0)) // ranks_here - cfg.loader_workers)
+
+
+def ema_average(decay: float):
+    """AveragedModel's update: ema ← d·ema + (1 − d)·w with d = min(decay, (1 + n) / (10 + n)), so that the
+    average of a short run is not dominated by its random start."""
+
+    def update(averaged: list[torch.Tensor], current: list[torch.Tensor], n: torch.Tensor) -> None:
+        d = min(decay, (1 + float(n)) / (10 + float(n)))
+        for a, c in zip(averaged, current, strict=True):
+            a.lerp_(c.detach(), 1 - d)
+
+    return update
 
 
 def pick_device(cfg: TrainConfig, local_rank: int) -> torch.device:
@@ -239,8 +253,8 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         resume = latest(self.run_dir)
         if resume is not None:
-            policy = load_checkpoint(resume).policy
-        elif job.init_from:
+            policy = load_checkpoint(resume, weights="trained").policy
+        elif job.init_from:  # the parent's evaluated weights (its EMA where it kept one)
             parent = load_checkpoint(job.init_from)
             policy = parent.policy  # the parent's architecture and weights; this job's training knobs
             policy.config = replace(parent.policy.config, **{k: getattr(job.policy, k) for k in (
@@ -248,6 +262,9 @@ class Trainer:
         else:
             policy = build_policy(job.policy)
         self.policy = policy.to(self.device)
+        self.ema = None
+        if cfg.ema_decay:
+            self.ema = AveragedModel(self.policy, multi_avg_fn=ema_average(cfg.ema_decay))
         self.optimizer = torch.optim.AdamW(param_groups(self.policy, cfg), lr=cfg.lr, betas=cfg.betas)
         warmup = max(1, cfg.warmup_steps)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: min(1.0, (s + 1) / warmup))
@@ -260,6 +277,9 @@ class Trainer:
             self.scheduler.load_state_dict(state["scheduler"])
             self.step, self.position, self.best = state["step"], state["position"], state["best"]
             self.cpu_s = state.get("cpu_s", 0.0)
+            if self.ema is not None and (resume / EMA_WEIGHTS).is_file():
+                self.ema.module.load_state_dict(load_file(str(resume / EMA_WEIGHTS), device=str(self.device)))
+                self.ema.n_averaged.fill_(self.step)
             self.history = [h for h in state["history"] if h["step"] <= self.step]
             rngs = state["rng"][self.rank]
             torch.set_rng_state(rngs["torch"])
@@ -272,6 +292,11 @@ class Trainer:
                                                  else None)
         if cfg.compile:
             self.model = torch.compile(self.model)
+
+    @property
+    def evaluated(self) -> ABCPolicy:
+        """The weights evaluation uses: the moving average where the run keeps one."""
+        return self.ema.module if self.ema is not None else self.policy
 
     def _rng_states(self) -> list[dict]:
         mine = {"torch": torch.get_rng_state(), "python": random.getstate(), "numpy": np.random.get_state()}
@@ -336,6 +361,8 @@ class Trainer:
                 self.position += 1
             grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip)
             self.optimizer.step()
+            if self.ema is not None:
+                self.ema.update_parameters(self.policy)
             self.scheduler.step()
             self.optimizer.zero_grad(set_to_none=True)
             self.step += 1
@@ -349,7 +376,7 @@ class Trainer:
                            "lr": self.scheduler.get_last_lr()[0], "cpu_s": self.cpu_s}, writer)
                 bar.set_postfix(loss=f"{train_loss:.4f}")
             if last or (cfg.eval_every and self.step % cfg.eval_every == 0):
-                metrics = evaluate(self.policy, val_set, cfg, self.device) if self.main else {}
+                metrics = evaluate(self.evaluated, val_set, cfg, self.device) if self.main else {}
                 self._log(metrics, writer)
             if last or (cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0):
                 self._checkpoint()
@@ -419,9 +446,11 @@ class Trainer:
                    "step": self.step, "position": self.position, "best": keep, "history": self.history,
                    "rng": states, "cpu_s": self.cpu_s}
         meta = {"run_id": job.run_id, "step": self.step, "parent": job.parent, "metrics": metrics,
+                "ema_decay": self.cfg.ema_decay,
                 "mixture": job.mixture, "kind": job.kind}
         save_checkpoint(folder, self.policy, meta, Path(job.norm_stats), trainer,
-                        vocabulary_from=Path(job.init_from) if job.init_from else None)
+                        vocabulary_from=Path(job.init_from) if job.init_from else None,
+                        ema=self.ema.module if self.ema is not None else None)
         self.best = keep
         if self.recorder:
             config = self.policy.config
