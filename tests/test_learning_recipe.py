@@ -7,6 +7,7 @@ import os
 from dataclasses import replace
 
 import numpy as np
+import pytest
 import torch
 from test_train import MICRO, cache, job  # noqa: F401 - cache is a fixture
 
@@ -140,3 +141,26 @@ def test_the_moving_average_follows_the_weights_and_is_what_a_checkpoint_loads(t
     assert not (plain / "ema.safetensors").exists()
     loaded = load_checkpoint(plain).policy.state_dict()[name]
     assert torch.equal(loaded, load_file(str(plain / "model.safetensors"))[name])
+
+
+class Metrics(ThreadWatch):
+    def __init__(self):
+        super().__init__()
+        self.lr: dict[int, float] = {}
+
+    def record_metrics(self, run_id, step, metrics):
+        if "lr" in metrics:
+            self.lr[step] = metrics["lr"]
+
+
+def test_the_lr_stays_constant_by_default_and_decays_to_zero_when_asked(tmp_path, cache):  # noqa: F811
+    runs = {}
+    for schedule in ("constant", "linear", "cosine"):
+        watch = Metrics()
+        train(job(tmp_path, cache, schedule, steps=8, lr=1e-3, warmup_steps=2, schedule=schedule, log_every=1),
+              progress=False, recorder=watch)
+        runs[schedule] = [watch.lr[s] for s in range(1, 9)]
+    assert runs["constant"] == [1e-3] * 8  # warmed up after step 1 (factor (s + 1) / 2)
+    assert runs["linear"] == pytest.approx([1e-3 * (1 - s / 8) for s in range(1, 9)])
+    assert runs["cosine"] == pytest.approx([1e-3 * 0.5 * (1 + np.cos(np.pi * s / 8)) for s in range(1, 9)])
+    assert runs["linear"][-1] == 0.0 and runs["cosine"][-1] == pytest.approx(0.0, abs=1e-12)

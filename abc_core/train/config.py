@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, make_dataclass
 
+SCHEDULES = ("constant", "cosine", "linear")
+
 
 def setting(default, doc: str):
     """A training setting: its default and a one-line doc, which become the CLI option's help."""
@@ -22,7 +24,9 @@ class TrainConfig:
                                                "counted across resumes)")
     batch_size: int = setting(32, "samples per optimizer step, over all ranks and accumulation micro-batches")
     lr: float = setting(1e-4, "peak learning rate")
-    warmup_steps: int = setting(1000, "linear warmup steps, then constant")
+    warmup_steps: int = setting(1000, "linear warmup steps")
+    schedule: str = setting("constant", "the LR after warmup: constant (ABC's), or a cosine or linear decay to 0 at "
+                                        "the end of the steps or of the CPU budget, whichever comes first")
     vision_lr_scale: float | None = setting(None, "the vision encoder's learning rate as a multiple of lr; none: 0.1 "
                                                   "from pretrained weights, 1.0 from random ones")
     weight_decay: float = setting(0.01, "AdamW weight decay (not on biases and norms)")
@@ -53,6 +57,8 @@ class TrainConfig:
                 raise ValueError(f"{name} {getattr(self, name)}: expected >= 1")
         if self.cpu_budget_s is not None and self.cpu_budget_s <= 0:
             raise ValueError(f"cpu_budget_s {self.cpu_budget_s}: expected a positive number of seconds")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule {self.schedule!r}: expected one of {', '.join(SCHEDULES)}")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ValueError(f"precision {self.precision!r}: expected auto, bf16 or fp32")
         if self.loader_workers < 0 or self.warmup_steps < 0:

@@ -1,4 +1,5 @@
-"""The training loop: AdamW (0.9, 0.95) with a separate vision LR scale, linear warmup then constant, grad-norm
+"""The training loop: AdamW (0.9, 0.95) with a separate vision LR scale, linear warmup then constant (or a
+cosine or linear decay over the step or CPU budget), grad-norm
 clipping, gradient accumulation, bf16 autocast where the device has it, optional torch.compile, and DDP when
 launched by torchrun (gloo on CPU, NCCL on GPUs). Offline metrics every `eval_every` steps go to TensorBoard,
 the run's history and a `RunRecorder` (the catalog, when a task runs it); checkpoints every `checkpoint_every`
@@ -10,6 +11,7 @@ from __future__ import annotations
 import bisect
 import json
 import logging
+import math
 import os
 import random
 import shutil
@@ -266,8 +268,7 @@ class Trainer:
         if cfg.ema_decay:
             self.ema = AveragedModel(self.policy, multi_avg_fn=ema_average(cfg.ema_decay))
         self.optimizer = torch.optim.AdamW(param_groups(self.policy, cfg), lr=cfg.lr, betas=cfg.betas)
-        warmup = max(1, cfg.warmup_steps)
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: min(1.0, (s + 1) / warmup))
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.step, self.position, self.best = 0, 0, []
         self.cpu_s = 0.0  #: CPU time training has used so far, over every resume
         self.history: list[dict] = []
@@ -394,6 +395,19 @@ class Trainer:
             dist.barrier()
         return summary
 
+    def _lr_factor(self, step: int) -> float:
+        """The LR at `step` as a fraction of `lr`: linear warmup, then the schedule. A decay runs over the steps or
+        the CPU budget, whichever the run has used more of, so that a budgeted run ends at 0 too."""
+        cfg = self.cfg
+        factor = min(1.0, (step + 1) / max(1, cfg.warmup_steps))
+        if cfg.schedule == "constant":
+            return factor
+        done = step / cfg.steps
+        if cfg.cpu_budget_s:
+            done = max(done, getattr(self, "cpu_s", 0.0) / cfg.cpu_budget_s)
+        done = min(1.0, done)
+        return factor * (0.5 * (1 + math.cos(math.pi * done)) if cfg.schedule == "cosine" else 1 - done)
+
     def draws(self, position: int):
         """This rank's rows of global micro-batch `position`'s random draws (noise, t, prefix lengths,
         conditioning dropout): the same whatever the number of ranks, and the same after a resume."""
@@ -402,13 +416,15 @@ class Trainer:
         return self.policy.draw(self.micro_batch, generator).rows(self.rank * per_rank, (self.rank + 1) * per_rank)
 
     def _over_budget(self) -> bool:
-        """Whether the CPU budget is spent (rank 0's clock decides, so that every rank stops at the same step)."""
+        """Whether the CPU budget is spent. Rank 0's clock decides for every rank, so that all stop at the same
+        step and a schedule over the budget gives them the same LR."""
         if self.cfg.cpu_budget_s is None:
             return False
-        over = torch.tensor([float(self.cpu_s >= self.cfg.cpu_budget_s)], device=self.device)
         if self.world > 1:
-            dist.broadcast(over, 0)
-        return bool(over.item())
+            clock = torch.tensor([self.cpu_s], dtype=torch.float64, device=self.device)
+            dist.broadcast(clock, 0)
+            self.cpu_s = clock.item()
+        return self.cpu_s >= self.cfg.cpu_budget_s
 
     def _mean_across_ranks(self, value: float) -> float:
         if self.world == 1:
