@@ -78,15 +78,16 @@ def expert_trial(job: tuple[str, dict, str, int]) -> tuple[str, dict, str, int, 
     return task, options, style, seed, info.rubric.strict_success, info.rubric.progress, cpu, info.step
 
 
-def expert_success(seeds: int) -> list[dict]:
-    """Strict success, mean progress and mean episode length per task variant and operator style, the episodes
-    run across all cores."""
-    jobs = [(task, options, style, seed) for task in EXPERTS for options in VARIANTS.get(task, [{}])
+def expert_success(seeds: int, tasks: list[str] | None = None) -> list[dict]:
+    """Strict success, mean progress and mean episode length per task variant and operator style (of `tasks`, or
+    of every task with an expert), the episodes run across all cores."""
+    tasks = tasks or list(EXPERTS)
+    jobs = [(task, options, style, seed) for task in tasks for options in VARIANTS.get(task, [{}])
             for style in STYLES for seed in range(seeds)]
     with ProcessPoolExecutor(multiprocessing.cpu_count(), mp_context=multiprocessing.get_context("forkserver")) as pool:
         trials = list(pool.map(expert_trial, jobs))
     rows = []
-    for task in EXPERTS:
+    for task in tasks:
         for options in VARIANTS.get(task, [{}]):
             for style in STYLES:
                 mine = [t for t in trials if t[0] == task and t[1] == options and t[2] == style]
@@ -116,12 +117,13 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, default=224)
     parser.add_argument("--success-only", action="store_true", help="measure only the experts' success table")
     parser.add_argument("--json", type=Path, help="with --success-only: also write the table to this file")
+    parser.add_argument("--tasks", nargs="+", choices=list(EXPERTS), help="with --success-only: only these tasks")
     args = parser.parse_args()
     console = Console()
     load_start = machine_load()
     size = args.image_size
     if args.success_only:
-        rows = expert_success(args.seeds)
+        rows = expert_success(args.seeds, args.tasks)
         console.print(success_table(rows, args.seeds))
         if args.json:
             args.json.write_text(json.dumps({"mujoco": mujoco.__version__, "seeds": args.seeds, "rows": rows}))

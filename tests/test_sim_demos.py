@@ -79,7 +79,7 @@ def test_a_recorded_demo_has_frames_states_actions_and_phases_in_step(tmp_path):
     assert spans[0]["start_step"] == 0 and spans[-1]["end_step"] == len(states)
     assert all(a["end_step"] == b["start_step"] for a, b in zip(spans, spans[1:], strict=False))
     grasp = next(s for s in spans if s["label"] == "lift")
-    assert actions[grasp["start_step"], 6] < 0.1  # the left or right gripper is closed while lifting
+    assert actions[grasp["start_step"], [6, 13]].min() < 0.1  # the left or right gripper is closed while lifting
     # the state is the observation before each action: the arm follows the commands with a lag
     assert np.abs(states[1:, :6] - actions[:-1, :6]).mean() < np.abs(states[:-1, :6] - actions[1:, :6]).mean() + 0.05
 

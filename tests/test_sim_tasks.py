@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from abc_core.sim.station import CENTRE_Y
 from abc_core.sim.tasks import PLANNED, make_task
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.bottles import BIN_CENTRE
@@ -57,3 +58,13 @@ def test_one_bottle_variant_and_registry():
     assert "sweep" in PLANNED
     with pytest.raises(ValueError, match="planned"):
         make_task("sweep")
+
+
+def test_with_one_bottle_the_seed_decides_which_arm_it_is_for():
+    task = make_task("bottles", bottles=1)
+    station = task.make_station()
+    sides = set()
+    for seed in range(12):
+        task.reset(station, seed=seed, joints14=HOME)
+        sides.add(bool(station.data.body("bottle0").xpos[1] > CENTRE_Y))  # left of the centre line: the left arm
+    assert sides == {True, False}

@@ -60,8 +60,12 @@ class Bottles(SimTask):
 
     def place(self, station: Station, rng: np.random.Generator) -> None:
         placed: list[tuple[np.ndarray, float]] = []
+        # bottles alternate between the arms' sides; with an odd count the seed picks the side of the first, so
+        # that one-bottle data exercises both arms (an even count draws nothing more: its placements stay as they
+        # were)
+        first = int(rng.integers(2)) if self.bottles % 2 else 0
         for i in range(self.bottles):
-            lo, hi = SPAWN_Y[i % 2]
+            lo, hi = SPAWN_Y[(first + i) % 2]
             for _ in range(1000):  # rejection sampling keeps the lying bottles apart
                 xy, yaw = np.array([rng.uniform(*SPAWN_X), rng.uniform(lo, hi)]), rng.uniform(0, np.pi)
                 ends = axis_ends(xy, yaw)
