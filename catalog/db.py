@@ -51,6 +51,13 @@ class EpisodeRow:
     subtasks: Sequence[tuple[int, int, str]] = ()
 
 
+def _among(column: str, values: Sequence[str] | None) -> tuple[str, list]:
+    """A WHERE clause keeping rows whose `column` is one of `values` (an empty list keeps none; None, all)."""
+    if values is None:
+        return "", []
+    return f"WHERE {column} IN (SELECT unnest(?::VARCHAR[]))", [list(values)]
+
+
 def _is_lock_error(e: Exception) -> bool:
     return "lock" in str(e).lower() and ("could not set" in str(e).lower() or "conflicting" in str(e).lower())
 
@@ -268,8 +275,7 @@ class Catalog:
     def status(self, datasets: Sequence[str] | None = None) -> dict[str, list[dict]]:
         """Episodes and hours by dataset and status, usable hours by dataset and task, and every failure with its
         stage and reason; of `datasets`, or of all."""
-        where, params = ("", []) if datasets is None else \
-            ("WHERE dataset IN (SELECT unnest(?::VARCHAR[]))", [list(datasets)])
+        where, params = _among("dataset", datasets)
         failed = f"{where} {'AND' if where else 'WHERE'} status = 'failed'"
         return {
             "by_status": self.rows(f"SELECT dataset, status, count(*) AS episodes, round(sum(duration_s) / 3600, 4) "
@@ -349,12 +355,11 @@ class Catalog:
         return rows[0]
 
     def run(self, run_id: str) -> dict:
-        """A training run's row: kind, parent, status, its folder, and the config and selection it started with."""
+        """A training run's row: kind, parent, status, its folder, the config and selection it started with."""
         rows = self.rows("SELECT * FROM runs WHERE run_id = ?", [run_id])
         if not rows:
             raise KeyError(f"no run {run_id!r} in the catalog")
-        return rows[0] | {"config": json.loads(rows[0]["config"] or "{}"),
-                          "selection": json.loads(rows[0]["selection"] or "{}")}
+        return rows[0]
 
     def kept_checkpoints(self) -> dict[str, str]:
         """Checkpoint id -> folder of every checkpoint whose files are kept, oldest first."""
@@ -388,8 +393,7 @@ class Catalog:
 
     def scores(self, checkpoint_ids: Sequence[str] | None = None) -> list[dict]:
         """Trials, strict success and progress per checkpoint, task and mode (of `checkpoint_ids`, or all)."""
-        where, params = ("WHERE checkpoint_id IN (SELECT unnest(?::VARCHAR[]))", [list(checkpoint_ids)]) \
-            if checkpoint_ids is not None else ("", [])
+        where, params = _among("checkpoint_id", checkpoint_ids)
         return self.rows(f"SELECT checkpoint_id, task, mode, trials, round(strict_success, 3) AS strict_success, "
                          f"round(progress, 3) AS progress FROM checkpoint_scores {where} ORDER BY ALL", params)
 

@@ -10,7 +10,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
-from prefect import get_run_logger, task
+from prefect import task
 from prefect.cache_policies import NONE
 
 from abc_core.dagger.mixture import round_parts
@@ -92,11 +92,7 @@ def rollout(checkpoint_path: str, task_spec: str, seed: int, out: str, episode_i
 def rollouts(checkpoint_path: str, task_spec: str, seeds: list[int], out: str, round_id: str, image_size: int,
              runner: dict, workers: int) -> list[dict]:
     jobs = [(checkpoint_path, task_spec, s, out, f"{round_id}-seed{s:05d}", image_size, runner) for s in seeds]
-    recorded = fan_out(rollout, jobs, "DAgger rollouts", workers=workers, processes=True)
-    total, teleop = sum(r["steps"] for r in recorded), sum(r["intervention_steps"] for r in recorded)
-    get_run_logger().info("%d rollouts, %d steps, %.0f%% under intervention", len(recorded), total,
-                          100 * teleop / max(1, total))
-    return recorded
+    return fan_out(rollout, jobs, "DAgger rollouts", workers=workers, processes=True)
 
 
 @task(name="dagger-mixture", cache_policy=NONE)

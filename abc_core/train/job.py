@@ -24,7 +24,7 @@ class TrainJob:
     kind: str = "pretrain"
     parent: str | None = None  #: catalog id of the checkpoint the run starts from
     init_from: str | None = None  #: that checkpoint's folder (its weights initialize the policy)
-    mixture: dict[str, float] | None = None  #: dataset -> weight; None: every step equally likely
+    mixture: dict[str, float] | None = None  #: mixture part -> weight; None: every step equally likely
     selection: dict = field(default_factory=dict)  #: how the episodes were chosen (SQL, datasets), for the record
 
     def to_json(self) -> dict:
@@ -39,8 +39,7 @@ class TrainJob:
         def refs(rows):
             return [EpisodeRef(**{**r, "subtasks": tuple(map(tuple, r.get("subtasks", ())))}) for r in rows]
 
-        train = dict(d["train"])
-        return cls(**{**d, "policy": PolicyConfig.from_json(d["policy"]), "train": TrainConfig(**train),
+        return cls(**{**d, "policy": PolicyConfig.from_json(d["policy"]), "train": TrainConfig(**d["train"]),
                       "train_episodes": refs(d["train_episodes"]), "val_episodes": refs(d["val_episodes"])})
 
     def save(self, path: Path) -> Path:

@@ -1,10 +1,10 @@
-"""The training loop: AdamW (0.9, 0.95) with a separate vision LR scale, linear warmup then constant (or a
-cosine or linear decay over the step or CPU budget), grad-norm
-clipping, gradient accumulation, bf16 autocast where the device has it, optional torch.compile, and DDP when
-launched by torchrun (gloo on CPU, NCCL on GPUs). Offline metrics every `eval_every` steps go to TensorBoard,
-the run's history and a `RunRecorder` (the catalog, when a task runs it); checkpoints every `checkpoint_every`
-steps and at the end keep the best k by val action error. A rerun of the same job resumes exactly where the last
-checkpoint left off: weights, optimizer, scheduler, RNG states and the position in the data order."""
+"""The training loop: AdamW (0.9, 0.95) with a separate vision LR scale, linear warmup then constant (or a cosine or
+linear decay over the step or CPU budget), grad-norm clipping, gradient accumulation, bf16 autocast where the device
+has it, optional torch.compile, and DDP when launched by torchrun (gloo on CPU, NCCL on GPUs). Offline metrics every
+`eval_every` steps go to TensorBoard, the run's history and a `RunRecorder` (the catalog, when a task runs it);
+checkpoints every `checkpoint_every` steps and at the end keep the best k by val action error. A rerun of the same
+job resumes exactly where the last checkpoint left off: weights, optimizer, scheduler, RNG states and the position
+in the data order."""
 
 from __future__ import annotations
 
@@ -267,11 +267,11 @@ class Trainer:
         self.ema = None
         if cfg.ema_decay:
             self.ema = AveragedModel(self.policy, multi_avg_fn=ema_average(cfg.ema_decay))
-        self.optimizer = torch.optim.AdamW(param_groups(self.policy, cfg), lr=cfg.lr, betas=cfg.betas)
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.step, self.position, self.best = 0, 0, []
         self.cpu_s = 0.0  #: CPU time training has used so far, over every resume
         self.history: list[dict] = []
+        self.optimizer = torch.optim.AdamW(param_groups(self.policy, cfg), lr=cfg.lr, betas=cfg.betas)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         if resume is not None:
             state = torch.load(resume / "trainer.pt", map_location="cpu", weights_only=False)
             self.optimizer.load_state_dict(state["optimizer"])
@@ -404,7 +404,7 @@ class Trainer:
             return factor
         done = step / cfg.steps
         if cfg.cpu_budget_s:
-            done = max(done, getattr(self, "cpu_s", 0.0) / cfg.cpu_budget_s)
+            done = max(done, self.cpu_s / cfg.cpu_budget_s)
         done = min(1.0, done)
         return factor * (0.5 * (1 + math.cos(math.pi * done)) if cfg.schedule == "cosine" else 1 - done)
 
