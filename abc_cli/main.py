@@ -201,6 +201,7 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
               where: str | None = typer.Option(None, "--where", help="SQL predicate over usable_episodes"),
               mixture: str | None = typer.Option(None, "--mixture", help='dataset weights, e.g. "a=0.8,b=0.2"'),
               preset: str = typer.Option("tiny", "--preset", help="tiny, S, B, L or xL"),
+              backbone: str | None = typer.Option(None, "--backbone", help="vit or resnet (default: the preset's)"),
               conditioning: str = typer.Option("xattn", "--conditioning", help="xattn or adaln"),
               max_prefix: int = typer.Option(7, "--max-prefix", help="training-time RTC prefix 0..N"),
               vision_weights: str | None = typer.Option(None, "--vision-weights", help="DINOv3/CLIP weights file"),
@@ -213,14 +214,14 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
 
     weights = _mixture(mixture)
     try:  # a bad preset or conditioning is refused here, before a flow run starts
-        model_preset(preset, conditioning=conditioning, max_prefix=max_prefix)
+        model_preset(preset, backbone, conditioning=conditioning, max_prefix=max_prefix)
     except ValueError as e:
         fail(str(e))
     from flows.pretrain import pretrain
 
     try:
-        summary = pretrain(dataset or None, where, weights, preset, conditioning, max_prefix, vision_weights,
-                           text_weights, nproc, run_name, train=train)
+        summary = pretrain(dataset or None, where, weights, preset, backbone, conditioning, max_prefix,
+                           vision_weights, text_weights, nproc, run_name, train=train)
     except ValueError as e:
         fail(str(e))
     console.print(summary)

@@ -28,7 +28,7 @@ def config_options(cls, param: str = "train"):
                 raise TypeError(f"{command.__name__}: its parameter {f.name!r} hides the {cls.__name__} setting")
             default = f.default if f.default is not MISSING else f.default_factory()
             flag = "--" + f.name.replace("_", "-")
-            if hints[f.name] is bool:  # both ways, so that a setting on by default can be turned off
+            if hints[f.name] in (bool, bool | None):  # both ways, so that a setting on by default can be turned off
                 flag = f"{flag}/--no-{flag[2:]}"
             option = typer.Option(default, flag, help=f.metadata.get("doc"), show_default=True)
             options.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=option,

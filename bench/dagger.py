@@ -1,67 +1,87 @@
-"""DAgger benchmark: `python -m bench.dagger [--demos 4] [--pretrain-steps 150] [--episodes 2] [--steps 50]`.
+"""DAgger benchmark: `python -m bench.dagger --home DIR [--checkpoint ID] [--episodes 20] [--trials 40]`.
 
-On this CPU, in one run: expert demonstrations of `bottles` with one bottle are recorded and prepared, a `tiny`
-policy is pretrained on them, then two DAgger rounds run back to back (the second starts from the first's
-checkpoint). Printed: each round's wall time split into rollout (simulation and policy), recording (encoding
-the episodes, summed over the parallel rollouts), data pipeline (ingest, re-encode, index), training and
-evaluation (sim-eval before and after), its intervention ratio and the sim progress before and after, with the
-machine's load at start and end. Everything lives in a temporary ABC_HOME.
+Does a DAgger round improve a policy? It starts from a checkpoint of a `bench.learning` workspace (`--home`, the
+same DIR that run kept) that succeeds on part of the held-out seeds: by default the one of that run's scored
+checkpoints whose strict success is nearest 40 %. One round runs on this CPU, as `abc dagger` runs it: rollouts
+of the policy with the scripted expert taking over when it stalls or strays, recorded and prepared, then
+training from the checkpoint on the 80:10:10 mixture (the parent's own data as its run drew it, the
+intervention segments, the rest of the round). Printed: strict success and progress before and after over the
+same held-out seeds, with 95 % intervals (Wilson per checkpoint; a paired bootstrap over seeds for the change),
+the intervention ratio, and the round's wall time by stage, with the machine's load at start and end.
 """
 
 from __future__ import annotations
 
 import argparse
-import tempfile
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.table import Table
+from scipy.stats import bootstrap
 
+from abc_core.sim import EVAL_SEED
+from bench.learning import success, trial_results
 from bench.machine import machine_load, use_workspace
+
+
+def starting_checkpoint(catalog, spec: str, trials: int, target: float = 0.4) -> str:
+    """The learning run's checkpoint whose held-out strict success is nearest `target`."""
+    rows = catalog.rows(
+        "SELECT checkpoint_id, avg(CAST(strict_success AS DOUBLE)) AS s, count(*) AS n FROM trials "
+        "WHERE task = ? AND mode = 'sim' AND status = 'scored' AND seed >= ? AND seed < ? "
+        "AND checkpoint_id LIKE 'learning-%' GROUP BY checkpoint_id HAVING count(*) = ?",
+        [spec, EVAL_SEED, EVAL_SEED + trials, trials])
+    if not rows:
+        raise SystemExit(f"no checkpoint of a bench.learning run has {trials} scored held-out trials of {spec} in "
+                         "this workspace: run `python -m bench.learning --home DIR` first, or pass --checkpoint")
+    return min(rows, key=lambda r: abs(r["s"] - target))["checkpoint_id"]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--demos", type=int, default=4)
-    parser.add_argument("--pretrain-steps", type=int, default=150)
-    parser.add_argument("--episodes", type=int, default=2, help="rollouts per round")
-    parser.add_argument("--steps", type=int, default=50, help="training steps per round")
-    parser.add_argument("--eval-trials", type=int, default=2)
-    parser.add_argument("--eval-seconds", type=float, default=20.0)
+    parser.add_argument("--home", type=Path, required=True, help="a bench.learning workspace")
+    parser.add_argument("--checkpoint", default=None, help="where the round starts (default: nearest 40 %% success)")
+    parser.add_argument("--bottles", type=int, default=1)
+    parser.add_argument("--episodes", type=int, default=20, help="rollouts in the round")
+    parser.add_argument("--trials", type=int, default=40, help="held-out seeds before and after")
+    parser.add_argument("--seconds", type=float, default=30.0, help="sim time cap per trial and rollout")
+    parser.add_argument("--steps", type=int, default=400, help="training steps of the round")
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--lr", type=float, default=1e-4)
     args = parser.parse_args()
     console = Console(width=200)
     load_start = machine_load()
-    with tempfile.TemporaryDirectory() as home:
-        use_workspace(Path(home))
-        from abc_core.sim.demos import generate
-        from abc_core.train import DaggerConfig, TrainConfig
-        from flows.dagger_round import dagger_round
-        from flows.prepare_data import prepare_data
-        from flows.pretrain import pretrain
+    use_workspace(args.home)
+    from abc_core.train import DaggerConfig
+    from abc_core.workspace import Workspace
+    from catalog import Catalog
+    from flows.dagger_round import dagger_round
 
-        demos = Path(home) / "demos"
-        generate("bottles", args.demos, demos, operators=3, image_size=224, task_options={"bottles": 1})
-        prepare_data([str(demos)], "recorder", "sim-bottles", category="pick-and-place", val_fraction=0.25)
-        base = pretrain(datasets=["sim-bottles"], run_name="bench-base", train=TrainConfig(
-            steps=args.pretrain_steps, batch_size=8, warmup_steps=10, eval_every=args.pretrain_steps,
-            checkpoint_every=args.pretrain_steps))
-        rounds, start = [], base["last"]
-        for _ in range(2):
-            row = dagger_round(start, episodes=args.episodes, eval_trials=args.eval_trials,
-                               eval_seconds=args.eval_seconds,
-                               train=DaggerConfig(steps=args.steps, batch_size=8, warmup_steps=5))
-            rounds.append(row)
-            start = row["new_checkpoint"]
-    table = Table(title=f"DAgger rounds on this CPU ({args.episodes} rollouts, {args.steps} training steps each)")
-    names = list(rounds[0]["timings"])
-    for column in ("round", *names, "total (s)", "intervention ratio", "sim progress before → after"):
+    spec = f"bottles:bottles={args.bottles}"
+    catalog = Catalog(Workspace.from_env().catalog_path)
+    start = args.checkpoint or starting_checkpoint(catalog, spec, args.trials)
+    row = dagger_round(start, spec, episodes=args.episodes, eval_trials=args.trials, eval_seconds=args.seconds,
+                       train=DaggerConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=20))
+    before = trial_results(catalog, start, spec, EVAL_SEED, args.trials)
+    after = trial_results(catalog, row["new_checkpoint"], spec, EVAL_SEED, args.trials)
+    b, a = (np.array([float(s) for _, s in r]) for r in (before, after))
+    change = bootstrap((b, a), lambda x, y: np.mean(y - x), paired=True, vectorized=False, n_resamples=10_000,
+                       confidence_level=0.95, method="percentile", random_state=0).confidence_interval
+
+    table = Table(title=f"one DAgger round on bottles ({args.bottles}) from {start}: {args.episodes} rollouts, "
+                        f"{args.steps} steps at batch {args.batch_size}, LR {args.lr:g}; {args.trials} held-out seeds")
+    for column in ("checkpoint", "progress", "strict success [95% CI]"):
         table.add_column(column)
-    for row in rounds:
-        t = row["timings"]
-        total = sum(v for k, v in t.items() if not k.startswith("recording"))
-        table.add_row(str(row["round"]), *(f"{t[n]:.0f}" for n in names), f"{total:.0f}",
-                      f"{row['intervention_ratio']:.0%}", f"{row['sim_before']:.2f} → {row['sim_after']:.2f}")
+    for name, results in ((start, before), (row["new_checkpoint"], after)):
+        s = success(results)
+        table.add_row(name, f"{s[0]:.0%}", f"{s[1]:.0%} [{s[2]:.0%}–{s[3]:.0%}]")
     console.print(table)
+    verdict = "an improvement beyond its interval" if change.low > 0 else "not beyond its interval"
+    console.print(f"change in strict success: {a.mean() - b.mean():+.0%} [95% CI {change.low:+.0%} to "
+                  f"{change.high:+.0%}, paired over seeds]: {verdict}")
+    console.print(f"intervention ratio {row['intervention_ratio']:.0%} of {row['steps']} rollout steps; round "
+                  "wall time by stage: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in row["timings"].items()))
     console.print(f"machine load (1/5/15 min) at start {load_start}, at end {machine_load()}")
 
 

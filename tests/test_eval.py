@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from abc_core.eval.runner import ChunkingPolicy
-from abc_core.eval.sim import ExpertPolicy, IdlePolicy, parse_task, rubric_template, run_trial
+from abc_core.eval.sim import ExpertPolicy, IdlePolicy, SimRobot, parse_task, rubric_template, run_trial
 from abc_core.sim.demos import run_expert
 from abc_core.sim.env import make_env
 from abc_core.video.decode import count_video_frames
@@ -30,6 +30,26 @@ def test_the_expert_as_a_policy_scores_as_the_expert_does(tmp_path):
 def test_a_do_nothing_policy_scores_zero():
     result = run_trial("mugs", 0, lambda e: IdlePolicy(), image_size=32, max_seconds=2.0)
     assert result.score == 0 and result.max_score == 6 and result.steps == 60 and not result.strict_success
+
+
+def test_a_trial_renders_only_the_steps_whose_images_a_policy_reads(monkeypatch):
+    env = make_env("bottles", 3, image_size=32, bottles=1)
+    renders = []
+    original = env.station.render
+    monkeypatch.setattr(env.station, "render", lambda: renders.append(env.steps) or original())
+    robot = SimRobot(env)
+    robot.start(3)
+    renders.clear()  # the reset's own observation
+    for step in range(12):
+        observation = robot.get_observation()
+        if step % 4 == 0:  # a policy that replans every 4 steps sees what an eager render shows
+            assert np.array_equal(observation["images"]["top"], original()["top"])
+        robot.send_action(env.station.state())
+    assert renders == [0, 4, 8]
+    with pytest.raises(RuntimeError, match="moved on"):
+        observation["images"]["top"]  # step 11's images, read after step 12 began
+    robot.get_observation()["images"]["top"]
+    assert renders[-1] == 12
 
 
 def test_task_specs_and_rubric_templates():

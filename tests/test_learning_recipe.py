@@ -164,3 +164,55 @@ def test_the_lr_stays_constant_by_default_and_decays_to_zero_when_asked(tmp_path
     assert runs["linear"] == pytest.approx([1e-3 * (1 - s / 8) for s in range(1, 9)])
     assert runs["cosine"] == pytest.approx([1e-3 * 0.5 * (1 + np.cos(np.pi * s / 8)) for s in range(1, 9)])
     assert runs["linear"][-1] == 0.0 and runs["cosine"][-1] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_a_frozen_prompt_encoder_keeps_its_weights_while_the_rest_trains(tmp_path, cache):  # noqa: F811
+    from abc_core.train.loop import Trainer
+
+    trainer = Trainer(job(tmp_path, cache, "frozen", steps=3, freeze_text=True, ema_decay=None), progress=False)
+    torch.manual_seed(0)  # the run's seed: the weights it starts from
+    start = {k: v.clone() for k, v in build_policy(MICRO).state_dict().items()}
+    trainer.run()
+    after = trainer.policy.state_dict()
+    assert all(torch.equal(after[k], start[k]) for k in start if k.startswith("text."))
+    assert not torch.equal(after["text_proj.weight"], start["text_proj.weight"])  # its projection learns
+    assert trainer.policy._prompt_cache  # the embeddings were computed once and kept
+
+
+def test_flow_times_favour_noise_when_asked():
+    uniform = build_policy(MICRO).draw(50_000, torch.Generator().manual_seed(0)).t
+    noisy = build_policy(replace(MICRO, time_alpha=3.0)).draw(50_000, torch.Generator().manual_seed(0)).t
+    assert abs(uniform.mean() - 0.5) < 0.01 and abs(noisy.mean() - 0.75) < 0.01  # Beta(3, 1) has mean 3/4
+    assert abs((noisy < 0.5).float().mean() - 0.5 ** 3) < 0.01  # its CDF is t³
+    with pytest.raises(ValueError, match="time_alpha"):
+        replace(MICRO, time_alpha=0.0)
+
+
+def test_a_state_only_dataset_decodes_no_video(cache, monkeypatch):  # noqa: F811
+    from abc_core.data import dataset
+
+    refs, norm = cache
+    with_images = ChunkDataset(refs, NormStats.load(norm), DataConfig(image_size=32))[5]
+    monkeypatch.setattr(dataset.POOL, "get", lambda uri: pytest.fail(f"decoded {uri}"))
+    state_only = ChunkDataset(refs, NormStats.load(norm), DataConfig(image_size=32, images=False))[5]
+    assert "images" not in state_only
+    assert all(torch.equal(state_only[k], with_images[k]) for k in ("state", "actions", "action_is_pad"))
+
+
+def test_frames_kept_in_memory_are_the_frames_decoded_and_only_when_the_selection_fits(cache, monkeypatch):  # noqa: F811
+    from abc_core.data import dataset
+
+    refs, norm = cache
+    config = DataConfig(image_size=32, augment=AugmentConfig(), seed=1)
+    decoded = ChunkDataset(refs, NormStats.load(norm), config)
+    kept = ChunkDataset(refs, NormStats.load(norm), replace(config, frame_memory_gb=1.0))
+    assert not decoded.keeps_frames and kept.keeps_frames
+    assert kept.frame_bytes == sum(r.num_steps for r in refs) * 3 * 32 * 32 * 3
+    for i in (0, 7, 7, len(kept) - 1):
+        assert torch.equal(kept.sample(i, 2)["images"], decoded.sample(i, 2)["images"])
+    monkeypatch.setattr(dataset.POOL, "get", lambda uri: pytest.fail(f"decoded {uri} again"))
+    for i in range(len(kept)):  # every episode was decoded once; nothing is decoded again
+        if kept.locate(i)[0].cache_uri in kept._frames:
+            kept.sample(i, 3)
+    too_small = replace(config, frame_memory_gb=kept.frame_bytes / 2 ** 30 / 2)
+    assert not ChunkDataset(refs, NormStats.load(norm), too_small).keeps_frames  # half of it: decode per sample

@@ -1,4 +1,5 @@
-"""ABC-DiT: preset sizes against the paper's, pretrained-weight layouts, RoPE, flow matching with RTC."""
+"""ABC-DiT: preset sizes against the paper's, pretrained-weight layouts, RoPE, the ResNet backbone, cached prompt
+embeddings, flow matching with RTC."""
 
 import json
 from dataclasses import replace
@@ -9,6 +10,7 @@ from safetensors.torch import save_file
 
 from abc_core.models.dit import HeadConfig
 from abc_core.models.policy import ABCPolicy, PolicyConfig, compose_prompt, count_parameters, head_parameters, preset
+from abc_core.models.resnet import ResNetConfig, SpatialSoftmax
 from abc_core.models.text import ClipTokenizer, byte_characters, load_clip_text
 from abc_core.models.vit import CLIP_MEAN, CLIP_STD, VIT_PRESETS, Rope2D, ViT, ViTConfig
 from abc_core.models.weights import WeightsError, load_vision
@@ -289,3 +291,90 @@ def test_config_round_trips_through_json():
     assert PolicyConfig.from_json(json.loads(json.dumps(config.to_json()))) == config
     with pytest.raises(ValueError, match="conditioning"):
         PolicyConfig(conditioning="film")
+
+
+def test_config_of_a_resnet_policy_round_trips_and_refuses_vit_weights():
+    config = preset("tiny", backbone="resnet")
+    assert config.vision.kind == "resnet"
+    assert PolicyConfig.from_json(json.loads(json.dumps(config.to_json()))) == config
+    with pytest.raises(ValueError, match="ViT backbone"):
+        replace(config, vision_weights="dinov3.pth")
+    with pytest.raises(ValueError, match="backbone 'cnn'"):
+        preset("tiny", backbone="cnn")
+
+
+def test_spatial_softmax_finds_where_a_feature_is():
+    readout = SpatialSoftmax(channels=2, keypoints=1, width=8)
+    with torch.no_grad():
+        readout.score.weight.zero_()
+        readout.score.bias.zero_()
+        readout.score.weight[0, 0] = 50.0  # keypoint 0 scores channel 0
+    where = {}
+    readout.proj.register_forward_hook(lambda m, args, out: where.update(xy=args[0][0, 0, :2]))
+    features = torch.zeros(1, 2, 5, 9)
+    features[0, 0, 1, 6] = 1.0  # row 1 of 5, column 6 of 9
+    readout(features)
+    assert torch.allclose(where["xy"], torch.tensor([6 / 8 * 2 - 1, 1 / 4 * 2 - 1]), atol=1e-3)  # (x, y) in [-1, 1]
+
+
+def test_a_resnet_policy_learns_actions_that_depend_on_where_an_object_is():
+    """The action is the position of a bright square: only a backbone that locates it can fit the chunks. (Flow
+    times drawn towards noise, as the tiny recipe does: with uniform times this takes several times the steps.)"""
+    torch.manual_seed(0)
+    vision = ResNetConfig(image_size=32, widths=(8, 16), blocks=(1, 1), keypoints=8, width=32)
+    policy = ABCPolicy(PolicyConfig(vision=vision, head=HeadConfig(64, 2, 4), text_dim=32, chunk=8, max_prefix=3,
+                                    p_drop_proprio=0.0, time_alpha=3.0))
+    g = torch.Generator().manual_seed(3)
+
+    def squares(b):
+        xy = torch.randint(2, 28, (b, 2), generator=g)
+        images = torch.zeros(b, 3, 3, 32, 32, dtype=torch.uint8)
+        for i, (x, y) in enumerate(xy.tolist()):
+            images[i, :, :, y - 2: y + 2, x - 2: x + 2] = 255
+        actions = ((xy.float() - 15) / 8)[:, None, :].repeat(1, 8, 7)  # (b, chunk, 14)
+        return {**batch(b), "images": images, "state": torch.zeros(b, 14), "actions": actions}
+
+    test = squares(32)
+
+    def action_error():
+        with torch.no_grad():
+            cond = policy.encode(test["images"], test["state"], test["prompt"])
+            return (policy.sample(cond, generator=torch.Generator().manual_seed(1)) - test["actions"]).norm(
+                dim=-1).mean().item()
+
+    spread = (test["actions"] - test["actions"].mean(0)).norm(dim=-1).mean().item()  # predicting the mean
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    for _ in range(600):
+        loss = policy.loss(squares(16), policy.draw(16, g))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert action_error() < 0.4 * spread, (action_error(), spread)
+
+
+def test_a_frozen_prompt_encoder_runs_once_per_prompt_and_its_projection_still_learns(monkeypatch):
+    policy = micro_policy()
+    calls = []
+    original = policy.text.forward
+    monkeypatch.setattr(policy.text, "forward", lambda texts: calls.append(list(texts)) or original(texts))
+    data = batch(b=8)
+    data["prompt"] = ["pick", "place"] * 4
+    policy.text.requires_grad_(False)
+    for seed in range(3):
+        policy.loss(data, policy.draw(8, torch.Generator().manual_seed(seed))).backward()
+    distinct = {p for texts in calls for p in texts}
+    assert sum(map(len, calls)) == len(distinct) <= 6  # every prompt variant once, however many steps
+    assert policy.text_proj.weight.grad is not None
+    assert all(p.grad is None for p in policy.text.parameters())
+    cached = policy.prompt_embeddings(["pick"])
+    with torch.no_grad():
+        original(["pick"])  # same weights: the cache holds what the encoder computes
+        for p in policy.text.parameters():
+            p.add_(1.0)
+    policy.load_state_dict(policy.state_dict())  # new weights clear the cache
+    assert not torch.allclose(policy.prompt_embeddings(["pick"]), cached)
+    policy.text.requires_grad_(True)  # a trained encoder runs at every step
+    calls.clear()
+    policy.loss(data, policy.draw(8, torch.Generator().manual_seed(0)))
+    policy.loss(data, policy.draw(8, torch.Generator().manual_seed(0)))
+    assert len(calls) == 2

@@ -21,7 +21,7 @@ def test_a_recipe_fills_what_a_flow_run_leaves_out_and_refuses_what_no_setting_i
     from flows.finetune import finetune
     from flows.pretrain import pretrain
 
-    assert (TrainConfig().lr, FinetuneConfig().lr, DaggerConfig().lr) == (1e-4, 1e-5, 1e-5)
+    assert (FinetuneConfig().lr, DaggerConfig().lr) == (1e-5, 1e-5)
     assert FinetuneConfig().warmup_steps == TrainConfig().warmup_steps  # the rest of the recipe unchanged
     given = {"train": {"steps": 5, "batch_size": 4}}
     assert pretrain.validate_parameters(given)["train"] == TrainConfig(steps=5, batch_size=4)
@@ -32,6 +32,22 @@ def test_a_recipe_fills_what_a_flow_run_leaves_out_and_refuses_what_no_setting_i
         pretrain.validate_parameters({"train": {"stepz": 5}})
     with pytest.raises(Exception, match="steps 0: expected >= 1"):
         pretrain.validate_parameters({"train": {"steps": 0}})
+
+
+def test_settings_left_at_none_come_from_the_model_presets_recipe():
+    from abc_core.data.dataset import EpisodeRef
+    from abc_core.models.policy import preset
+    from abc_core.train import TrainJob
+
+    paper, tiny = TrainConfig().for_preset("xL"), TrainConfig().for_preset("tiny")
+    assert (paper.lr, paper.warmup_steps, paper.schedule, paper.freeze_text) == (1e-4, 1000, "constant", False)  # ABC's
+    assert (tiny.lr, tiny.warmup_steps, tiny.schedule, tiny.freeze_text) == (3e-4, 100, "cosine", True)
+    assert TrainConfig(lr=1e-3).for_preset("tiny").lr == 1e-3  # what a run sets stays
+    assert FinetuneConfig().for_preset("tiny").lr == 1e-5
+    ref = EpisodeRef("cache/episode_0", "d", "0", 10, "task", "op")
+    job = TrainJob("run", "runs/run", preset("S"), TrainConfig(steps=3), [ref], [], "norm_stats.json")
+    assert (job.train.lr, job.train.steps) == (1e-4, 3)  # a job's settings are concrete, as its job.json records
+    assert TrainJob.from_json(json.loads(json.dumps(job.to_json()))).train == job.train
 
 
 PROBE = """

@@ -1,6 +1,7 @@
 """The training dataset: every step of the selected cache episodes as a sample of three camera images, the
 normalized 14-D state and the normalized 30-step action chunk that follows, with prompt, operator and subtask.
-Frames come through the per-process reader pool, so DataLoader workers keep their decoders open."""
+Frames come through the per-process reader pool, so DataLoader workers keep their decoders open; when the whole
+selection fits the memory allowed, each episode is decoded once and its frames kept at the model's size."""
 
 from __future__ import annotations
 
@@ -57,6 +58,8 @@ class DataConfig:
     chunk: int = layout.CHUNK  #: future actions per sample; past the episode end the last action repeats
     augment: AugmentConfig | None = None  #: None: no augmentation (validation)
     seed: int = 0
+    images: bool = True  #: False: state-and-action samples, no video decoded (a privileged-state policy's data)
+    frame_memory_gb: float = 0.0  #: keep every decoded frame (at image_size) when the selection fits this; 0: never
 
     def __post_init__(self):
         if self.chunk < 1 or self.image_size < 8:
@@ -74,6 +77,11 @@ class ChunkDataset(Dataset):
             raise ValueError("no episodes selected")
         self._starts = np.concatenate([[0], np.cumsum([e.steps for e in self.episodes])]).tolist()
         self._arrays: OrderedDict[str, np.ndarray] = OrderedDict()
+        whole = {e.cache_uri: e.num_steps for e in self.episodes}  # windows of one episode share its frames
+        #: what keeping every frame of the selected episodes at the model's size takes
+        self.frame_bytes = sum(whole.values()) * len(layout.CAMERA_ROLES) * self.config.image_size ** 2 * 3
+        self.keeps_frames = self.config.images and self.frame_bytes <= self.config.frame_memory_gb * 2 ** 30
+        self._frames: dict[str, np.ndarray] = {}  #: cache_uri -> (T, cameras, S, S, 3), when they fit
 
     def __len__(self) -> int:
         return self._starts[-1]
@@ -104,16 +112,9 @@ class ChunkDataset(Dataset):
         end = len(sa) if ep.stop is None else min(ep.stop, len(sa))
         steps = np.arange(k, k + self.config.chunk)
         rows = np.minimum(steps, end - 1)
-        views = {role: frames[0] for role, frames in POOL.get(ep.cache_uri).frames([k]).items()}
-        size = self.config.image_size
-        if next(iter(views.values())).shape[0] != size:
-            views = {r: cv2.resize(v, (size, size), interpolation=cv2.INTER_AREA) for r, v in views.items()}
-        if self.config.augment is not None:
-            views = augment_views(views, np.random.default_rng([self.config.seed, epoch, index]), self.config.augment)
-        images = np.stack([views[r] for r in layout.CAMERA_ROLES]).transpose(0, 3, 1, 2)  # (3 cams, C, H, W)
         d = layout.DIM
         return {
-            "images": torch.from_numpy(np.ascontiguousarray(images)),
+            **(self._images(ep, k, epoch, index) if self.config.images else {}),
             "state": torch.from_numpy(self.norm.state.normalize(sa[k, :d]).astype(np.float32)),
             "actions": torch.from_numpy(self.norm.actions.normalize(sa[rows, d:]).astype(np.float32)),
             "action_is_pad": torch.from_numpy(steps >= end),
@@ -124,6 +125,28 @@ class ChunkDataset(Dataset):
             "episode_id": ep.episode_id,
             "step": k,
         }
+
+    def _decoded(self, uri: str, steps: Sequence[int]) -> dict[str, np.ndarray]:
+        """Per camera role, (N, S, S, 3) frames at `steps`, at the model's size."""
+        size = self.config.image_size
+        views = POOL.get(uri).frames(steps)
+        if next(iter(views.values())).shape[1] != size:
+            views = {r: np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in v])
+                     for r, v in views.items()}
+        return views
+
+    def _images(self, ep: EpisodeRef, k: int, epoch: int, index: int) -> dict:
+        if self.keeps_frames:  # the whole episode decoded in one pass, the first time any of its steps is drawn
+            if ep.cache_uri not in self._frames:
+                views = self._decoded(ep.cache_uri, range(POOL.get(ep.cache_uri).num_frames))
+                self._frames[ep.cache_uri] = np.stack([views[r] for r in layout.CAMERA_ROLES], axis=1)
+            views = dict(zip(layout.CAMERA_ROLES, self._frames[ep.cache_uri][k], strict=True))
+        else:
+            views = {role: frames[0] for role, frames in self._decoded(ep.cache_uri, [k]).items()}
+        if self.config.augment is not None:
+            views = augment_views(views, np.random.default_rng([self.config.seed, epoch, index]), self.config.augment)
+        images = np.stack([views[r] for r in layout.CAMERA_ROLES]).transpose(0, 3, 1, 2)  # (3 cams, C, H, W)
+        return {"images": torch.from_numpy(np.ascontiguousarray(images))}
 
 
 def make_loader(dataset: Dataset, *, batch_size: int, sampler=None, workers: int = 0, **kwargs) -> DataLoader:

@@ -4,7 +4,7 @@ a do-nothing one), and one seeded trial of any policy with its rubric breakdown,
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
@@ -17,8 +17,38 @@ from abc_core.sim.experts import Driver, expert_for, style
 from abc_core.sim.tasks import make_task
 
 
+class LazyViews(Mapping):
+    """The cameras' images of one step, rendered the first time any of them is read. A chunking policy looks only
+    when it plans its next chunk (every `horizon` steps), and the expert never does, so the steps in between cost
+    physics alone. Reading them after the robot has moved on is refused: they would show a later state."""
+
+    def __init__(self, render: Callable[[], dict[str, np.ndarray]], timings: Timings):
+        self._render, self._timings = render, timings
+        self._views: dict[str, np.ndarray] | None = None
+        self.current = True
+
+    def _rendered(self) -> dict[str, np.ndarray]:
+        if self._views is None:
+            if not self.current:
+                raise RuntimeError("an observation's images were read after the robot moved on to the next step")
+            t0 = time.perf_counter()
+            self._views = self._render()
+            self._timings.render += time.perf_counter() - t0
+        return self._views
+
+    def __getitem__(self, role: str) -> np.ndarray:
+        return self._rendered()[role]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._rendered())
+
+    def __len__(self) -> int:
+        return len(self._rendered())
+
+
 class SimRobot:
-    """A `SimEnv` as a robot: observations rendered after every step; time in physics and rendering counted."""
+    """A `SimEnv` as a robot: an observation after every step, its images rendered when read; time in physics
+    and rendering counted."""
 
     def __init__(self, env: SimEnv, video: RolloutVideo | None = None):
         self.env, self.video = env, video
@@ -26,10 +56,15 @@ class SimRobot:
         self.info: StepInfo | None = None
         self._observation: dict | None = None
 
+    def _observe(self) -> dict:
+        if self._observation is not None and isinstance(self._observation["images"], LazyViews):
+            self._observation["images"].current = False
+        views = LazyViews(self.env.station.render, self.timings) if self.env.render else {}
+        return {"images": views, "state": self.env.station.state()}
+
     def start(self, seed: int) -> None:
-        t0 = time.perf_counter()
-        self._observation = self.env.reset(seed)
-        self.timings.render += time.perf_counter() - t0
+        self.env.reset(seed)
+        self._observation = self._observe()
         self.info = None
 
     def get_observation(self) -> dict:
@@ -38,10 +73,8 @@ class SimRobot:
     def send_action(self, action14: np.ndarray) -> None:
         t0 = time.perf_counter()
         self.info = self.env.advance(action14)
-        t1 = time.perf_counter()
-        self._observation = self.env.observation()
-        self.timings.physics += t1 - t0
-        self.timings.render += time.perf_counter() - t1
+        self.timings.physics += time.perf_counter() - t0
+        self._observation = self._observe()
         if self.video is not None:
             self.video.add(self._observation["images"], self.info)
 

@@ -1,5 +1,6 @@
-"""ABC-DiT: a shared ViT over the three cameras, a prompt encoder, a proprio MLP and the DiT action head, trained by
-flow matching with training-time RTC, sampled with 10 Euler steps that keep an executed prefix pinned.
+"""ABC-DiT: a shared vision encoder (a ViT, or a small ResNet that trains from scratch) over the three cameras, a
+prompt encoder, a proprio MLP and the DiT action head, trained by flow matching with training-time RTC, sampled
+with 10 Euler steps that keep an executed prefix pinned.
 
 Time convention: t = 1 is noise. x_t = (1 − t)·a + t·ε and the head predicts u = ε − a, so an Euler step from t
 to t − Δ is x ← x − Δ·u."""
@@ -15,17 +16,19 @@ from torch import nn
 from abc_core import layout
 from abc_core.models.dit import ActionHead, HeadConfig
 from abc_core.models.layers import CrossAttention
+from abc_core.models.resnet import RESNET_PRESETS, ResNet, ResNetConfig
 from abc_core.models.text import BuiltinText
 from abc_core.models.vit import VIT_PRESETS, ViT, ViTConfig
 
 CONDITIONINGS = ("xattn", "adaln")
+BACKBONES = {"vit": ViTConfig, "resnet": ResNetConfig}
 
 
 @dataclass(frozen=True)
 class PolicyConfig:
     preset: str = "tiny"
     conditioning: str = "xattn"  #: "xattn": pooled cross-attention; "adaln": camera summaries in AdaLN only
-    vision: ViTConfig = field(default_factory=lambda: VIT_PRESETS["tiny"])
+    vision: ViTConfig | ResNetConfig = field(default_factory=lambda: VIT_PRESETS["tiny"])
     head: HeadConfig = field(default_factory=lambda: HeadConfig(128, 4, 4))
     text_dim: int = 512
     queries_per_image: int = 12
@@ -35,6 +38,7 @@ class PolicyConfig:
     chunk: int = layout.CHUNK
     max_prefix: int = 7  #: training-time RTC draws a prefix length from 0..max_prefix per sample
     prefix_noise: float = 0.05
+    time_alpha: float = 1.0  #: flow times drawn from Beta(time_alpha, 1): 1 is uniform; above 1 favours noisy times
     p_operator: float = 0.2  #: conditioning dropout: operator id appended to the prompt with this probability
     p_subtask: float = 0.2  #: subtask appended (where annotated)
     p_drop_proprio: float = 0.1
@@ -47,6 +51,11 @@ class PolicyConfig:
             raise ValueError(f"conditioning {self.conditioning!r}: expected one of {', '.join(CONDITIONINGS)}")
         if not 0 <= self.max_prefix < self.chunk:
             raise ValueError(f"max_prefix {self.max_prefix}: expected 0..{self.chunk - 1}")
+        if self.time_alpha <= 0:
+            raise ValueError(f"time_alpha {self.time_alpha}: expected > 0")
+        if self.vision_weights and self.vision.kind != "vit":
+            raise ValueError(f"vision_weights {self.vision_weights}: pretrained weights are for a ViT backbone, "
+                             f"not {self.vision.kind}")
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -55,7 +64,8 @@ class PolicyConfig:
     def from_json(cls, d: dict) -> PolicyConfig:
         vision = {k: tuple(v) if isinstance(v, list) else v for k, v in d["vision"].items()}  # JSON has no tuples
         dims = tuple(d["text_dims"]) if d.get("text_dims") else None
-        return cls(**{**d, "vision": ViTConfig(**vision), "head": HeadConfig(**d["head"]), "text_dims": dims})
+        backbone = BACKBONES[vision.get("kind", "vit")]  # checkpoints from before the ResNet have ViTs
+        return cls(**{**d, "vision": backbone(**vision), "head": HeadConfig(**d["head"]), "text_dims": dims})
 
 
 #: Action-head sizes; with the ViT-B backbone these are the paper's S, B, L and xL (see README: model sizes).
@@ -68,11 +78,30 @@ HEAD_PRESETS = {
 }
 
 
-def preset(name: str, **overrides) -> PolicyConfig:
+#: each preset's vision encoder by backbone; the paper's sizes use ViT-B
+VISION_PRESETS = {
+    "vit": lambda name: VIT_PRESETS["tiny" if name == "tiny" else "B"],
+    "resnet": lambda name: RESNET_PRESETS["tiny" if name == "tiny" else "18"],
+}
+DEFAULT_BACKBONE = {"tiny": "resnet"}  #: presets not named here default to the paper's ViT
+#: the tiny preset's own choices for training from scratch on a CPU (README: learning); the paper's sizes keep ABC's
+TINY_RECIPE = {"time_alpha": 3.0}
+
+
+def preset(name: str, backbone: str | None = None, **overrides) -> PolicyConfig:
+    """The `name` preset with a `backbone` (vit or resnet; None: the preset's default)."""
     if name not in HEAD_PRESETS:
         raise ValueError(f"unknown model preset {name!r}; available: {', '.join(HEAD_PRESETS)}")
-    vision = VIT_PRESETS["tiny" if name == "tiny" else "B"]
-    return replace(PolicyConfig(preset=name, vision=vision, head=HEAD_PRESETS[name]), **overrides)
+    backbone = backbone or DEFAULT_BACKBONE.get(name, "vit")
+    if backbone not in VISION_PRESETS:
+        raise ValueError(f"unknown backbone {backbone!r}; available: {', '.join(VISION_PRESETS)}")
+    vision = VISION_PRESETS[backbone](name)
+    recipe = TINY_RECIPE if name == "tiny" else {}
+    return replace(PolicyConfig(preset=name, vision=vision, head=HEAD_PRESETS[name], **recipe), **overrides)
+
+
+def vision_encoder(config: ViTConfig | ResNetConfig) -> nn.Module:
+    return ResNet(config) if config.kind == "resnet" else ViT(config)
 
 
 class AttentionPool(nn.Module):
@@ -133,7 +162,7 @@ class ABCPolicy(nn.Module):
         super().__init__()
         c = self.config = config
         d = c.head.width
-        self.vision = vision or ViT(c.vision)
+        self.vision = vision or vision_encoder(c.vision)
         self.text = text or BuiltinText(out_dim=c.text_dim)
         vw = self.vision.width
         self.text_proj = nn.Linear(c.text_dim, d)
@@ -148,6 +177,23 @@ class ABCPolicy(nn.Module):
             inputs = (c.cameras + 2) * d
         self.cond = nn.Sequential(nn.Linear(inputs, d), nn.SiLU(), nn.Linear(d, d))
         self.head = ActionHead(c.head, c.action_dim, c.chunk, cross=c.conditioning == "xattn")
+        self._prompt_cache: dict[str, torch.Tensor] = {}
+
+    def prompt_embeddings(self, prompts: list[str]) -> torch.Tensor:
+        """(B, text_dim): the prompt encoder's output, computed once per distinct prompt while the encoder is
+        frozen (no trainable weight), since a training run sees the same few prompts at every step."""
+        if any(p.requires_grad for p in self.text.parameters()):
+            self._prompt_cache.clear()
+            return self.text(prompts)
+        new = [p for p in dict.fromkeys(prompts) if p not in self._prompt_cache]
+        if new:
+            with torch.no_grad():
+                self._prompt_cache.update(zip(new, self.text(new), strict=True))
+        return torch.stack([self._prompt_cache[p] for p in prompts])
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        self._prompt_cache.clear()  # embeddings of the weights being replaced
+        super()._load_from_state_dict(*args, **kwargs)
 
     # -- conditioning -------------------------------------------------------------------------------------------
     def encode(self, images: torch.Tensor, state: torch.Tensor, prompts: list[str],
@@ -157,7 +203,7 @@ class ABCPolicy(nn.Module):
         x = images.flatten(0, 1)
         x = x.float() / 255.0 if not x.is_floating_point() else x
         cls, patches = self.vision(x)
-        parts = [self.text_proj(self.text(prompts))]
+        parts = [self.text_proj(self.prompt_embeddings(prompts))]
         proprio = self.proprio(state)
         if drop_proprio is not None:
             proprio = torch.where(drop_proprio[:, None], self.no_proprio.expand_as(proprio), proprio)
@@ -178,7 +224,10 @@ class ABCPolicy(nn.Module):
         """The random choices of one training batch. A function of the generator alone, so DDP ranks can each
         take their rows of one global draw, and a resumed run draws what the uninterrupted one would have."""
         c, b, shape = self.config, batch_size, (batch_size, self.config.chunk, self.config.action_dim)
-        return Draws(noise=torch.randn(shape, generator=generator), t=torch.rand(b, generator=generator),
+        # Beta(α, 1) by its inverse CDF: near t = 1 the chunk can only come from the observation, so more draws
+        # there teach the conditioning sooner
+        t = torch.rand(b, generator=generator) ** (1 / c.time_alpha)
+        return Draws(noise=torch.randn(shape, generator=generator), t=t,
                      prefix_len=torch.randint(0, c.max_prefix + 1, (b,), generator=generator),
                      jitter=c.prefix_noise * torch.randn(shape, generator=generator),
                      drop_proprio=torch.rand(b, generator=generator) < c.p_drop_proprio,

@@ -17,6 +17,7 @@ from abc_core.models.layers import Attention, Mlp
 
 @dataclass(frozen=True)
 class ViTConfig:
+    kind: str = "vit"
     image_size: int = 224
     patch: int = 16
     width: int = 768

@@ -3,9 +3,20 @@ dataclasses with no torch behind them, so the CLI and the flows make their optio
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, make_dataclass
+from dataclasses import dataclass, field, fields, make_dataclass, replace
 
 SCHEDULES = ("constant", "cosine", "linear")
+
+#: what a setting left at none becomes, by model preset: the tiny preset's recipe for a CPU (README: learning)
+#: and, for the paper's sizes, ABC's
+PRESET_RECIPES = {
+    "tiny": {"lr": 3e-4, "warmup_steps": 100, "schedule": "cosine", "freeze_text": True},
+    "paper": {"lr": 1e-4, "warmup_steps": 1000, "schedule": "constant", "freeze_text": False},
+}
+
+
+def by_preset(name: str) -> str:
+    return f"; none: the preset's ({', '.join(f'{k} {v[name]}' for k, v in PRESET_RECIPES.items())})"
 
 
 def setting(default, doc: str):
@@ -23,12 +34,16 @@ class TrainConfig:
     cpu_budget_s: float | None = setting(None, "stop sooner once training used this much CPU time (all threads, "
                                                "counted across resumes)")
     batch_size: int = setting(32, "samples per optimizer step, over all ranks and accumulation micro-batches")
-    lr: float = setting(1e-4, "peak learning rate")
-    warmup_steps: int = setting(1000, "linear warmup steps")
-    schedule: str = setting("constant", "the LR after warmup: constant (ABC's), or a cosine or linear decay to 0 at "
-                                        "the end of the steps or of the CPU budget, whichever comes first")
+    lr: float | None = setting(None, "peak learning rate" + by_preset("lr"))
+    warmup_steps: int | None = setting(None, "linear warmup steps" + by_preset("warmup_steps"))
+    schedule: str | None = setting(None, "the LR after warmup: constant (ABC's), or a cosine or linear decay to 0 at "
+                                         "the end of the steps or of the CPU budget, whichever comes first"
+                                   + by_preset("schedule"))
     vision_lr_scale: float | None = setting(None, "the vision encoder's learning rate as a multiple of lr; none: 0.1 "
                                                   "from pretrained weights, 1.0 from random ones")
+    freeze_text: bool | None = setting(None, "keep the prompt encoder's weights as they start (random, or CLIP's); "
+                                             "its embeddings are then computed once per distinct prompt"
+                                       + by_preset("freeze_text"))
     weight_decay: float = setting(0.01, "AdamW weight decay (not on biases and norms)")
     betas: tuple[float, float] = setting((0.9, 0.95), "AdamW betas")
     grad_clip: float = setting(10.0, "gradient-norm clip")
@@ -44,6 +59,9 @@ class TrainConfig:
     val_batches: int = setting(4, "batches per offline evaluation")
     log_every: int = setting(10, "steps between train-loss logs")
     loader_workers: int = setting(0, "DataLoader worker processes per rank")
+    frame_memory_gb: float = setting(4.0, "decode each episode once and keep its frames (at the model's image size) "
+                                          "when a dataset's selection fits in this many GB per process; 0: decode "
+                                          "the frames of every sample")
     threads: int | None = setting(None, "torch threads per rank; none: the rank's share of the cores, less one "
                                         "per loader worker (each decodes on a core of its own)")
     augment: bool = setting(True, "ABC's image augmentations")
@@ -57,17 +75,22 @@ class TrainConfig:
                 raise ValueError(f"{name} {getattr(self, name)}: expected >= 1")
         if self.cpu_budget_s is not None and self.cpu_budget_s <= 0:
             raise ValueError(f"cpu_budget_s {self.cpu_budget_s}: expected a positive number of seconds")
-        if self.schedule not in SCHEDULES:
+        if self.schedule is not None and self.schedule not in SCHEDULES:
             raise ValueError(f"schedule {self.schedule!r}: expected one of {', '.join(SCHEDULES)}")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ValueError(f"precision {self.precision!r}: expected auto, bf16 or fp32")
-        if self.loader_workers < 0 or self.warmup_steps < 0:
+        if self.loader_workers < 0 or (self.warmup_steps or 0) < 0:
             raise ValueError("loader_workers and warmup_steps must be >= 0")
         if self.ema_decay is not None and not 0 < self.ema_decay < 1:
             raise ValueError(f"ema_decay {self.ema_decay}: expected between 0 and 1 (or none)")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads {self.threads}: expected >= 1")
         object.__setattr__(self, "betas", tuple(self.betas))  # JSON and Prefect hand it over as a list
+
+    def for_preset(self, preset: str) -> TrainConfig:
+        """This config with what it leaves at none taken from the model preset's recipe."""
+        recipe = PRESET_RECIPES.get(preset, PRESET_RECIPES["paper"])
+        return replace(self, **{k: v for k, v in recipe.items() if getattr(self, k) is None})
 
 
 def recipe(name: str, base: type[TrainConfig] = TrainConfig, **defaults) -> type[TrainConfig]:

@@ -27,6 +27,9 @@ class TrainJob:
     mixture: dict[str, float] | None = None  #: mixture part -> weight; None: every step equally likely
     selection: dict = field(default_factory=dict)  #: how the episodes were chosen (SQL, datasets), for the record
 
+    def __post_init__(self):
+        self.train = self.train.for_preset(self.policy.preset)  # the settings left to the preset, made concrete
+
     def to_json(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         d["policy"], d["train"] = self.policy.to_json(), asdict(self.train)

@@ -260,10 +260,11 @@ class Trainer:
             parent = load_checkpoint(job.init_from)
             policy = parent.policy  # the parent's architecture and weights; this job's training knobs
             policy.config = replace(parent.policy.config, **{k: getattr(job.policy, k) for k in (
-                "max_prefix", "prefix_noise", "p_operator", "p_subtask", "p_drop_proprio")})
+                "max_prefix", "prefix_noise", "time_alpha", "p_operator", "p_subtask", "p_drop_proprio")})
         else:
             policy = build_policy(job.policy)
         self.policy = policy.to(self.device)
+        self.policy.text.requires_grad_(not cfg.freeze_text)
         self.ema = None
         if cfg.ema_decay:
             self.ema = AveragedModel(self.policy, multi_avg_fn=ema_average(cfg.ema_decay))
@@ -329,8 +330,12 @@ class Trainer:
                    "near_constant_actions": idle}
         size = self.policy.config.vision.image_size
         train_set, sizes, weights = datasets(job.train_episodes, norm, DataConfig(
-            image_size=size, augment=AugmentConfig() if cfg.augment else None, seed=cfg.seed), job.mixture)
-        val_set = ChunkDataset(job.val_episodes or job.train_episodes[:1], norm, DataConfig(image_size=size))
+            image_size=size, augment=AugmentConfig() if cfg.augment else None, seed=cfg.seed,
+            frame_memory_gb=cfg.frame_memory_gb), job.mixture)
+        val_set = ChunkDataset(job.val_episodes or job.train_episodes[:1], norm, DataConfig(
+            image_size=size, frame_memory_gb=cfg.frame_memory_gb))
+        applied["frames_in_memory_gb"] = round(sum(p.frame_bytes for p in [*train_set.datasets, val_set]
+                                                   if p.keeps_frames) / 2 ** 30, 3)
         stream = BatchStream(sizes, weights, self.micro_batch, self.position, cfg.seed, self.rank, self.world)
         extra = {"persistent_workers": True, "multiprocessing_context": "forkserver"} if cfg.loader_workers else {}
         batches = iter(DataLoader(train_set, batch_sampler=stream, num_workers=cfg.loader_workers, **extra))
