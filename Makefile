@@ -2,7 +2,7 @@
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test lock bench bench-learning system
+.PHONY: demo test lock bench bench-learning bench-dagger system
 
 # Exactly the versions the suite was tested with: requirements.lock pins every package with its hashes (torch as
 # the CPU 2.13.0 wheel on this disk), and the project goes in on top of it with the locked setuptools, adding
@@ -45,8 +45,13 @@ bench: $(BIN)/.installed system
 	$(BIN)/python -m bench.sim
 	$(BIN)/python -m bench.train
 	$(BIN)/python -m bench.eval
-	$(BIN)/python -m bench.dagger
 
-# does the policy learn? (about 1.5 h: demonstrations, a 60 CPU-minute training budget, 80 sim trials)
+# does the policy learn? (about 2 h: demonstrations, a 60 CPU-minute budget beside the privileged ablation on the
+# other core, 240 sim trials); the workspace is kept for bench-dagger
+LEARNING_HOME ?= .bench-learning
 bench-learning: $(BIN)/.installed system
-	$(BIN)/python -m bench.learning
+	$(BIN)/python -m bench.learning --privileged --home $(LEARNING_HOME) --plot $(LEARNING_HOME)/learning.png
+
+# does a DAgger round improve it? (after bench-learning, from its checkpoint nearest 40 % success)
+bench-dagger: $(BIN)/.installed system
+	$(BIN)/python -m bench.dagger --home $(LEARNING_HOME)

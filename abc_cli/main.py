@@ -299,6 +299,7 @@ def demo(episodes: int = typer.Option(24, "--episodes", help="expert demonstrati
     catalog = Catalog(ws.catalog_path)
     print_rows(catalog.scores(), title="scores")
     print_rows(catalog.real_trials(), title="real-robot queue (abc real-eval next)")
+    console.print(f"\nsucceeded on a held-out trial: {', '.join(result['succeeded']) or 'none of the checkpoints'}")
     console.print(f"\nworkspace: {ws.root}\ncatalog:   {ws.catalog_path}\nreport:    {result['report']}\n"
                   f"videos:    {result['videos']}\n"
                   'try:       abc sql "SELECT * FROM checkpoint_lineage"   ·   abc serve   ·   abc real-eval next')

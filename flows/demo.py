@@ -47,9 +47,11 @@ def demo(episodes: int = 24, pretrain_steps: int = 600, finetune_steps: int = 10
     report = workspace_report(str(ws.catalog_path), str(ws.report_dir), str(ws.root))
     lines = [f"| {s['checkpoint_id']} | {s['trials']} | {s['progress']:.0%} | {s['strict_success']:.0%} |"
              for s in scores]
+    succeeded = [s["checkpoint_id"] for s in scores if s["strict_success"]]
     create_markdown_artifact(key="demo", description="the demo's checkpoints and where to look", markdown="\n".join(
         ["| checkpoint | sim trials | progress | strict success |", "|---|---|---|---|", *lines, "",
-         f"report: {report}", f"real-robot trials queued: {len(queue['queued'])} (abc real-eval next)"]))
-    return {"checkpoints": checkpoints, "scores": scores, "round": round_["round_id"],
+         f"succeeded on a held-out trial: {', '.join(succeeded) or 'none'}", f"report: {report}",
+         f"real-robot trials queued: {len(queue['queued'])} (abc real-eval next)"]))
+    return {"checkpoints": checkpoints, "scores": scores, "succeeded": succeeded, "round": round_["round_id"],
             "intervention_ratio": round_["intervention_ratio"], "report": str(report),
             "videos": str(ws.evals_dir), "real_queue": queue["queued"]}
