@@ -1,4 +1,6 @@
-"""What every `abc` command prints: tables, and errors that end the command with exit code 2."""
+"""What every `abc` command prints: tables, and errors that end the command with exit code 2. Everything is
+printed as text, never as Rich markup: a cell or a message can hold a path, an error or a query's result, and
+`[/abs/path]` is not a closing tag."""
 
 from __future__ import annotations
 
@@ -7,8 +9,9 @@ from collections.abc import Sequence
 import typer
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
-console = Console()
+console = Console(markup=False, emoji=False)
 
 
 def fail(message: str) -> None:
@@ -17,11 +20,11 @@ def fail(message: str) -> None:
 
 
 def print_table(columns: Sequence[str], rows: Sequence[Sequence], title: str | None = None) -> None:
-    table = Table(title=title)
+    table = Table(title=None if title is None else Text(title))
     for c in columns:
-        table.add_column(c)
+        table.add_column(Text(str(c)))
     for r in rows:
-        table.add_row(*[f"{v:.3f}" if isinstance(v, float) else ("" if v is None else str(v)) for v in r])
+        table.add_row(*[Text(f"{v:.3f}" if isinstance(v, float) else ("" if v is None else str(v))) for v in r])
     console.print(table)
 
 

@@ -5,13 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
 
+from abc_cli.output import console
 from abc_core.sim import DEMO_SEED
 from abc_core.workspace import Workspace
 
 app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False)
-console = Console()
 
 TASK_OPT = typer.Option("bottles", "--task", help="sim task (bottles, mugs, dishrack)")
 OPTION_OPT = typer.Option([], "--option", "-o", help="task option KEY=VALUE, e.g. -o bottles=1")

@@ -1,9 +1,11 @@
-"""The `Episode` every reader yields: 14-D state and action on the 30 Hz clock, frames per camera role; and the
-one place that names an episode's folder (`episode_<id>`, in every format and in the training cache)."""
+"""The `Episode` every reader yields: 14-D state and action on the 30 Hz clock, frames per camera role; the
+one place that names an episode's folder (`episode_<id>`, in every format and in the training cache); and the
+rule every identifier that becomes a path part or a key obeys."""
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -16,6 +18,27 @@ from abc_core import layout
 FOLDER_PREFIX = "episode_"
 FOLDER_GLOB = FOLDER_PREFIX + "*"  #: matches every episode folder in a dataset's (or task's) folder
 
+#: an id that becomes a path part or a key (dataset, episode, run, ...): a letter or digit, then letters, digits,
+#: ".", "_" or "-", 128 characters at most. So no "/", "\\", "..", leading dot, space or control character ever
+#: reaches a path. Free text (task names, prompts, operator notes) is stored as data and never becomes a path.
+ID_RULE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+ID_RULE_TEXT = "a letter or digit, then letters, digits, '.', '_' or '-' (at most 128)"
+
+
+class IdentifierError(ValueError):
+    """An id outside `ID_RULE`; the message shows the value escaped."""
+
+    def __init__(self, kind: str, value: object):
+        self.kind, self.value = kind, value
+        super().__init__(f"{kind} {ascii(value)}: expected {ID_RULE_TEXT}")
+
+
+def check_id(kind: str, value: object) -> str:
+    """`value` if it obeys the identifier rule, else `IdentifierError` naming `kind` ("dataset", "episode id")."""
+    if not isinstance(value, str) or not ID_RULE.fullmatch(value):
+        raise IdentifierError(kind, value)
+    return value
+
 
 def episode_name(episode_id: str) -> str:
     """The name of an episode's folder, and how errors name the episode."""
@@ -23,7 +46,7 @@ def episode_name(episode_id: str) -> str:
 
 
 def episode_folder(parent: str | Path, episode_id: str) -> Path:
-    return Path(parent) / episode_name(episode_id)
+    return Path(parent) / episode_name(check_id("episode id", episode_id))
 
 
 def is_episode_folder(name: str) -> bool:
@@ -88,8 +111,13 @@ class Episode:
         return episode_name(self.episode_id)
 
     def validate(self) -> Episode:
-        """Raise `EpisodeError` unless states, actions, cameras and subtasks fit the ABC layout."""
+        """Raise `EpisodeError` unless the id obeys the identifier rule and states, actions, cameras and subtasks
+        fit the ABC layout."""
         path = self.source_uri
+        try:
+            check_id("episode id", self.episode_id)
+        except IdentifierError as e:  # named escaped: the id itself must not reach a path, a log or a terminal
+            raise EpisodeError(f"{FOLDER_PREFIX}{ascii(self.episode_id)}", str(e), path) from None
         for what, arr in (("state", self.states), ("action", self.actions)):
             if arr.ndim != 2 or arr.shape[1] != layout.DIM:
                 raise EpisodeError(self.name, f"{what} has shape {arr.shape}, expected (T, {layout.DIM})", path)

@@ -6,7 +6,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from abc_core.episode import episode_folder
+from abc_core.episode import check_id, episode_folder
 
 DEFAULT_HOME = Path("~/.abc")
 
@@ -39,14 +39,25 @@ class Workspace:
         """`$ABC_HOME`, or `~/.abc` when it is unset."""
         return cls(Path(os.environ.get("ABC_HOME") or DEFAULT_HOME).expanduser().resolve())
 
+    def inside(self, path: Path) -> Path:
+        """`path`, refused unless it lies under the workspace's root once its ".." are taken out: whatever an id
+        holds, the pipeline renames and deletes nothing outside its workspace. (Lexically, so a cache folder the
+        user links to another disk still works.)"""
+        if not Path(os.path.normpath(path)).is_relative_to(os.path.normpath(self.root)):
+            raise ValueError(f"{path}: outside the workspace {self.root}")
+        return path
+
     def dataset_cache(self, dataset: str) -> Path:
-        return self.cache_dir / dataset
+        return self.inside(self.cache_dir / check_id("dataset", dataset))
 
     def episode_cache(self, dataset: str, split: str, episode_id: str) -> Path:
-        return episode_folder(self.cache_dir / dataset / split, episode_id)
+        return self.inside(episode_folder(self.dataset_cache(dataset) / check_id("split", split), episode_id))
 
     def norm_stats_path(self, dataset: str) -> Path:
-        return self.cache_dir / dataset / "norm_stats.json"
+        return self.dataset_cache(dataset) / "norm_stats.json"
+
+    def run_dir(self, run_id: str) -> Path:
+        return self.inside(self.runs_dir / check_id("run", run_id))
 
     def create(self) -> Workspace:
         for d in (self.root, self.cache_dir, self.runs_dir, self.prefect_home,

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from prefect import flow, get_run_logger
 
+from abc_core.episode import check_id
 from abc_core.formats import detect_format, get_format
 from abc_core.formats.source import source_uri
 from abc_core.workspace import Workspace
@@ -16,7 +17,8 @@ from tasks.ingest import discover_episodes, ingest_episode
 
 
 def dataset_name(path: Path) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(path).resolve().name).strip("-") or "dataset"
+    """A dataset name from a folder's, within the identifier rule."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(path).resolve().name).lstrip("._-").rstrip("-")[:128] or "dataset"
 
 
 @flow(name="ingest")
@@ -29,7 +31,7 @@ def ingest(path: str, format: str = "auto", dataset: str | None = None, task: st
     if format == "auto":
         format = detect_format(root)
     get_format(format)  # an unknown name fails here, before anything is recorded
-    dataset = dataset or dataset_name(root)
+    dataset = check_id("dataset", dataset or dataset_name(root))  # refused before anything is recorded
     options = options or {}
     catalog = Catalog(Workspace.from_env().create().catalog_path)
     catalog.ensure_dataset(dataset, format, source_uri(root), options, val_fraction)

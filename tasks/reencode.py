@@ -25,8 +25,8 @@ def reencode_episode(home: str, dataset: str, episode_id: str, source_uri: str, 
     ws = Workspace(Path(home))
     catalog = Catalog(ws.catalog_path)
     split = split_of(episode_id, val_fraction)
-    local = ws.episode_cache(dataset, split, episode_id)
     try:
+        local = ws.episode_cache(dataset, split, episode_id)  # an id outside the rule: this episode's failure
         ep = get_format(source_format).read(source_uri, **options)
         cache.write_episode(ep, local, image_size=image_size, encoder=EncoderSettings(threads=threads),
                             extra_metadata={"dataset": dataset, "split": split})

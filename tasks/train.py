@@ -121,7 +121,7 @@ def run_training(kind: str, run_id: str, policy: PolicyConfig, config: TrainConf
     """Norm stats, the job, training, the artifacts: a run of `policy` on `data` ({"train", "val"} episode rows),
     from scratch or continuing `parent`."""
     ws = Workspace.from_env().create()
-    run_dir = str(ws.runs_dir / run_id)
+    run_dir = str(ws.run_dir(run_id))
     norm_stats = run_norm_stats(run_dir, data["train"], parent.path if parent else None)
     job = TrainJob(run_id=run_id, run_dir=run_dir, policy=policy, train=config,
                    train_episodes=[EpisodeRef(**r) for r in data["train"]],

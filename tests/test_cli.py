@@ -52,3 +52,12 @@ def test_prepare_data_then_sql(workspace, tmp_path):
     refused = runner.invoke(app, ["sql", "DROP TABLE episodes"])
     assert refused.exit_code == 2 and "read-only" in refused.output
     assert runner.invoke(app, ["sql", "SELECT count(*) FROM episodes"]).exit_code == 0
+
+
+def test_tables_print_what_cells_hold_not_markup(workspace):
+    """A failure's reason names its file in brackets; Rich would read `[/abs/top.mp4]` as a closing tag."""
+    query = "SELECT 'episode_7: [/abs/top.mp4]' AS \"error [reason]\", '[bold]x[/bold] :smile:' AS note"
+    result = runner.invoke(app, ["sql", query])
+    assert result.exit_code == 0, result.output
+    for text in ("episode_7: [/abs/top.mp4]", "error [reason]", "[bold]x[/bold] :smile:"):
+        assert text in result.output

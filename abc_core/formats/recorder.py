@@ -30,6 +30,7 @@ from abc_core.episode import (
     EpisodeError,
     Frames,
     Subtask,
+    check_id,
     episode_folder,
     episode_id_of,
     episode_name,
@@ -128,7 +129,7 @@ class EpisodeRecorder:
     def __init__(self, root: Path, episode_id: str, task: str,
                  encoder: EncoderSettings = EncoderSettings(crf=20, threads=1)):
         self.episode_id, self.task = episode_id, task
-        self.final = episode_folder(Path(root) / task, episode_id)
+        self.final = episode_folder(Path(root) / check_id("task folder", task), episode_id)
         self.final.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{self.final.name}-", dir=self.final.parent))
         self._writers = {r: VideoWriter(self.tmp / f"{r}.mp4", encoder) for r in layout.CAMERA_ROLES}

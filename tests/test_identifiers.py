@@ -1,0 +1,66 @@
+"""One identifier rule for every id that becomes a path part: a hostile episode id fails its episode, escaped, and
+nothing outside the workspace is renamed or deleted."""
+
+import json
+
+import pytest
+
+from abc_core.episode import IdentifierError, check_id
+from abc_core.formats import synthetic
+from abc_core.workspace import Workspace
+from catalog import Catalog
+
+
+@pytest.mark.parametrize("value", ["0042", "bottles-bottles1-seed00000", "3f2a9c1e-77aa-4f0b-9d2e-1c2b3a4d5e6f",
+                                   "dagger-r1-1a2b3c4d", "run_7.b", "A" * 128])
+def test_ids_within_the_rule(value):
+    assert check_id("episode id", value) == value
+
+
+@pytest.mark.parametrize("value", ["", ".", "..", "../x", "a/b", "a\\b", ".hidden", "-rf", "_x", "a b", "a\nb",
+                                   "x\x1b[31m", "é", "A" * 129, 42, None])
+def test_ids_outside_the_rule_are_refused_and_shown_escaped(value):
+    with pytest.raises(IdentifierError) as refused:
+        check_id("dataset", value)
+    message = str(refused.value)
+    assert message.startswith(f"dataset {ascii(value)}: expected a letter or digit")
+    assert message.isascii() and "\n" not in message and "\x1b" not in message
+
+
+def test_workspace_paths_stay_inside_the_workspace(tmp_path):
+    ws = Workspace(tmp_path / "home")
+    assert ws.episode_cache("d", "train", "0001") == ws.cache_dir / "d" / "train" / "episode_0001"
+    for call in (lambda: ws.episode_cache("d", "train", "x/../../../../../victim"),
+                 lambda: ws.dataset_cache(".."), lambda: ws.run_dir("../../etc"),
+                 lambda: ws.episode_cache("d", "../..", "0001")):
+        with pytest.raises(IdentifierError):
+            call()
+    with pytest.raises(ValueError, match="outside the workspace"):
+        ws.inside(ws.cache_dir / ".." / ".." / "elsewhere")
+    linked = tmp_path / "big-disk"
+    linked.mkdir()
+    (tmp_path / "home").mkdir()
+    ws.cache_dir.symlink_to(linked)  # a cache folder linked to another disk is still the workspace's
+    assert ws.inside(ws.dataset_cache("d")) == ws.cache_dir / "d"
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_an_episode_id_that_walks_out_of_the_workspace_fails_and_touches_nothing_outside(workspace, tmp_path):
+    from flows.prepare_data import prepare_data
+
+    folders = synthetic.write_dataset(tmp_path / "raw", episodes=2, seconds=1.0, size=(64, 48), seed=3)
+    victim = workspace.root.parent / "victim"  # where five ".." lead from a cache episode folder
+    victim.mkdir()
+    (victim / "keep.txt").write_text("mine")
+    hostile = "x/" + "../" * 5 + victim.name
+    meta = json.loads((folders[1] / "episode.json").read_text())
+    good_id = json.loads((folders[0] / "episode.json").read_text())["episode_id"]
+    (folders[1] / "episode.json").write_text(json.dumps({**meta, "episode_id": hostile}))
+
+    prepare_data([str(tmp_path / "raw")], "recorder", "raw", val_fraction=0.0)
+    assert [p.name for p in victim.iterdir()] == ["keep.txt"] and (victim / "keep.txt").read_text() == "mine"
+    rows = {r["status"]: r for r in Catalog(workspace.catalog_path).episodes("raw")}
+    assert set(rows) == {"indexed", "failed"} and rows["indexed"]["episode_id"] == good_id
+    failed = rows["failed"]
+    assert failed["failed_stage"] == "ingest" and ascii(hostile) in failed["error"]
+    assert "expected a letter or digit" in failed["error"] and str(folders[1]) in failed["error"]
