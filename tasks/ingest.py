@@ -7,7 +7,7 @@ from pathlib import Path
 from prefect import task
 from prefect.cache_policies import NONE
 
-from abc_core.episode import EpisodeError, episode_id_of
+from abc_core.episode import EpisodeError, episode_id_of, episode_name
 from abc_core.formats import get_format
 from catalog import Catalog
 from catalog.db import EpisodeRow
@@ -25,7 +25,9 @@ def ingest_episode(catalog_path: str, dataset: str, format: str, uri: str, optio
     catalog = Catalog(Path(catalog_path))
     try:
         ep = fmt.read(uri, **options)
-    except EpisodeError as e:
+    except Exception as e:  # noqa: BLE001 - whatever one episode's input does, it is that episode's failure
+        if not isinstance(e, EpisodeError):  # a reader's own slip: still named by the episode and its file
+            e = EpisodeError(episode_name(fmt.guess_id(uri)), f"{type(e).__name__}: {e}", uri)
         episode_id = episode_id_of(e.episode)
         catalog.record_failed(dataset, episode_id, uri, format, "ingest", str(e), task=task_name)
         return {"uri": uri, "episode_id": episode_id, "status": "failed", "error": str(e)}

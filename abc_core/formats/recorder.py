@@ -72,7 +72,19 @@ def read(uri: str, **options: object) -> Episode:
         raise EpisodeError(name, "missing episode.json", meta_path) from e
     except json.JSONDecodeError as e:
         raise EpisodeError(name, f"episode.json is not valid JSON ({e})", meta_path) from e
-    name = episode_name(meta.get("episode_id", guess_id(uri)))
+    name = episode_name(meta.get("episode_id", guess_id(uri)) if isinstance(meta, dict) else guess_id(uri))
+    try:
+        return _episode(folder, meta, name, uri)
+    except av.FFmpegError as e:  # first: PyAV's errors are ValueErrors too
+        raise EpisodeError(name, f"cannot decode a camera video: {e}", folder) from e
+    except KeyError as e:
+        raise EpisodeError(name, f"episode.json has no {e.args[0]!r}", meta_path) from e
+    except (ValueError, TypeError, AttributeError) as e:  # a bad date, a step that is not a number, a list for a dict
+        raise EpisodeError(name, f"episode.json: {type(e).__name__}: {e}", meta_path) from e
+
+
+def _episode(folder: Path, meta: dict, name: str, uri: str) -> Episode:
+    meta_path = folder / "episode.json"
     if meta.get("fps", layout.FPS) != layout.FPS:
         raise EpisodeError(name, f"fps {meta['fps']}, expected {layout.FPS}", meta_path)
 

@@ -1,5 +1,6 @@
-"""One identifier rule for every id that becomes a path part: a hostile episode id fails its episode, escaped, and
-nothing outside the workspace is renamed or deleted."""
+"""Hostile and broken input: one identifier rule for every id that becomes a path part (a hostile episode id fails
+its episode, escaped, and nothing outside the workspace is renamed or deleted), and every broken episode fails
+alone, with its reason and its file."""
 
 import json
 
@@ -64,3 +65,31 @@ def test_an_episode_id_that_walks_out_of_the_workspace_fails_and_touches_nothing
     failed = rows["failed"]
     assert failed["failed_stage"] == "ingest" and ascii(hostile) in failed["error"]
     assert "expected a letter or digit" in failed["error"] and str(folders[1]) in failed["error"]
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_each_broken_episode_json_fails_its_own_episode_with_the_reason_and_the_rest_go_on(workspace, tmp_path):
+    from flows.prepare_data import prepare_data
+
+    folders = synthetic.write_dataset(tmp_path / "raw", episodes=5, seconds=1.0, size=(64, 48), seed=4)
+    ids = [json.loads((f / "episode.json").read_text())["episode_id"] for f in folders]
+
+    def edit(folder, change):
+        meta = json.loads((folder / "episode.json").read_text())
+        change(meta)
+        (folder / "episode.json").write_text(json.dumps(meta))
+
+    edit(folders[1], lambda m: m.pop("task"))
+    edit(folders[2], lambda m: m.update(collected_at="yesterday"))
+    edit(folders[3], lambda m: m.update(subtasks=[{"start_step": "x", "end_step": 5, "label": "grasp"}]))
+    camera = next(folders[4].glob("*.mp4"))
+    camera.write_bytes(b"not an mp4 at all")
+
+    prepare_data([str(tmp_path / "raw")], "recorder", "raw", val_fraction=0.0)
+    rows = {r["episode_id"]: r for r in Catalog(workspace.catalog_path).episodes("raw")}
+    assert rows[ids[0]]["status"] == "indexed"
+    reasons = {i: rows[i]["error"] for i in ids[1:]}
+    assert all(rows[i]["status"] == "failed" and rows[i]["failed_stage"] == "ingest" for i in ids[1:])
+    assert "no 'task'" in reasons[ids[1]] and "yesterday" in reasons[ids[2]] and "'x'" in reasons[ids[3]]
+    assert all(f"episode_{i}" in reasons[i] and str(folders[k + 1]) in reasons[i] for k, i in enumerate(ids[1:]))
+    assert "cannot decode a camera video" in reasons[ids[4]] and camera.name in reasons[ids[4]]
