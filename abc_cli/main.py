@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from enum import StrEnum
 from pathlib import Path
 
@@ -145,7 +146,8 @@ def prepare_data(paths: list[Path], format: Format = FORMAT_OPT, dataset: str | 
 @app.command()
 def sql(query: str, csv: Path | None = typer.Option(None, "--csv"), json_: Path | None = typer.Option(None, "--json"),
         parquet: Path | None = typer.Option(None, "--parquet")) -> None:
-    """Query the catalog (read-only). Views: hours_by_task, hours_by_category, hours_by_operator, annotated_hours."""
+    """Query the catalog: one SELECT, read-only, without file or network access (export with --csv, --json or
+    --parquet; `-` writes to stdout). Views: hours_by_task, hours_by_category, hours_by_operator, annotated_hours."""
     import duckdb
 
     from catalog import Catalog, ReadOnlyViolation
@@ -162,13 +164,22 @@ def sql(query: str, csv: Path | None = typer.Option(None, "--csv"), json_: Path 
         import pyarrow.csv as pcsv
         import pyarrow.parquet as pq
 
+        def sink(path: Path):
+            return sys.stdout.buffer if str(path) == "-" else path
+
         table = pa.table({c: [r[i] for r in rows] for i, c in enumerate(columns)})
         if csv:
-            pcsv.write_csv(table, csv)
+            pcsv.write_csv(table, sink(csv))
         if parquet:
-            pq.write_table(table, parquet)
+            pq.write_table(table, sink(parquet))
         if json_:
-            json_.write_text(json.dumps([dict(zip(columns, r, strict=True)) for r in rows], default=str, indent=1))
+            text = json.dumps([dict(zip(columns, r, strict=True)) for r in rows], default=str, indent=1)
+            if str(json_) == "-":
+                sys.stdout.write(text + "\n")
+            else:
+                json_.write_text(text)
+        if "-" in (str(csv), str(parquet), str(json_)):
+            return  # stdout holds the export alone
     print_table(columns, rows)
 
 

@@ -32,6 +32,12 @@ class ReadOnlyViolation(RuntimeError):
     pass
 
 
+#: the free-form query door (`Catalog.query`, `abc sql`) opens the catalog with no way out of it
+QUERY_CONFIG = {"enable_external_access": False, "lock_configuration": True, "autoinstall_known_extensions": False,
+                "autoload_known_extensions": False}
+READ_STATEMENTS = ("SELECT", "EXPLAIN")
+
+
 class ScoreRejected(ValueError):
     """A real-robot score that cannot be taken (unknown trial, scored twice, an item out of range)."""
 
@@ -68,12 +74,12 @@ class Catalog:
         self.lock_timeout_s = lock_timeout_s
 
     # -- connections -------------------------------------------------------------------------------------------
-    def _connect(self, read_only: bool) -> duckdb.DuckDBPyConnection:
+    def _connect(self, read_only: bool, config: dict | None = None) -> duckdb.DuckDBPyConnection:
         deadline = time.monotonic() + self.lock_timeout_s
         delay = 0.02
         while True:
             try:
-                return duckdb.connect(str(self.path), read_only=read_only)
+                return duckdb.connect(str(self.path), read_only=read_only, config=config or {})
             except duckdb.IOException as e:
                 if not _is_lock_error(e) or time.monotonic() > deadline:
                     if _is_lock_error(e):
@@ -102,11 +108,11 @@ class Catalog:
                 con.close()
 
     @contextmanager
-    def reader(self) -> Iterator[duckdb.DuckDBPyConnection]:
+    def reader(self, config: dict | None = None) -> Iterator[duckdb.DuckDBPyConnection]:
         if not self.path.exists():
             self.migrate()
         with _PROCESS_LOCK:
-            con = self._connect(read_only=True)
+            con = self._connect(read_only=True, config=config)
             try:
                 yield con
             finally:
@@ -145,15 +151,22 @@ class Catalog:
 
     # -- queries -----------------------------------------------------------------------------------------------
     def query(self, sql: str, params: Sequence | None = None) -> tuple[list[str], list[tuple]]:
-        """Run `sql` read-only; a statement that writes is refused with `ReadOnlyViolation`."""
-        with self.reader() as con:
+        """Run one SELECT (or EXPLAIN) on a connection that can change nothing: the catalog read-only, no file
+        system or network access (no COPY, EXPORT, read_text or glob of any file, no INSTALL or LOAD), settings
+        locked. Anything else is refused with `ReadOnlyViolation`, before it runs."""
+        with self.reader(QUERY_CONFIG) as con:
+            statements = con.extract_statements(sql)
+            if len(statements) != 1:
+                raise ReadOnlyViolation(f"queries are read-only, one per call: {len(statements)} statements")
+            kind = statements[0].type.name
+            if kind not in READ_STATEMENTS:
+                allowed = " or ".join(READ_STATEMENTS)
+                raise ReadOnlyViolation(f"queries are read-only: a {kind} statement; only {allowed} runs here "
+                                        "(export with --csv, --json or --parquet)")
             try:
                 rel = con.execute(sql, params or [])
-            except (duckdb.InvalidInputException, duckdb.PermissionException) as e:
-                if "read-only" in str(e).lower() or "read only" in str(e).lower():
-                    raise ReadOnlyViolation(
-                        f"the catalog is opened read-only for queries; this statement writes: {e}") from e
-                raise
+            except duckdb.PermissionException as e:
+                raise ReadOnlyViolation(f"queries are read-only, without file or network access: {e}") from e
             columns = [d[0] for d in rel.description] if rel.description else []
             return columns, rel.fetchall()
 

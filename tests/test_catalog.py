@@ -58,11 +58,34 @@ def test_reingest_replaces_a_failed_row_with_another_id(tmp_path):
     assert c.query("SELECT count(*) FROM subtasks")[1] == [(1,)]
 
 
-def test_query_is_read_only(tmp_path):
+def test_query_is_read_only_for_the_catalog_and_for_the_machine(tmp_path):
     c = Catalog(tmp_path / "catalog.duckdb")
     c.migrate()
-    with pytest.raises(ReadOnlyViolation, match="read-only"):
-        c.query("DELETE FROM episodes")
+    secret = tmp_path / "secret.txt"
+    secret.write_text("key=1234")
+    out = tmp_path / "out"
+    refused = {
+        "DELETE FROM episodes": "a DELETE statement",
+        f"COPY episodes TO '{out}.csv'": "a COPY statement",
+        f"EXPORT DATABASE '{out}'": "a EXPORT statement",
+        "SELECT 1; SELECT 2": "one per call: 2 statements",
+        f"SELECT 1; COPY episodes TO '{out}.csv'": "2 statements",
+        f"SELECT * FROM read_text('{secret}')": "without file or network access",
+        f"SELECT * FROM glob('{tmp_path}/*')": "without file or network access",
+        f"SELECT * FROM read_csv('{secret}')": "without file or network access",
+        "INSTALL httpfs": "a LOAD statement",
+        "LOAD httpfs": "a LOAD statement",
+        f"ATTACH '{out}.duckdb'": "a ATTACH statement",
+        "PRAGMA enable_profiling": "a PRAGMA statement",
+        "SET enable_external_access = true": "a SET statement",
+    }
+    for sql, reason in refused.items():
+        with pytest.raises(ReadOnlyViolation, match="read-only") as e:
+            c.query(sql)
+        assert reason in str(e.value), (sql, str(e.value))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["catalog.duckdb", "secret.txt"]  # nothing written
+    assert c.query("SELECT count(*) AS n FROM episodes") == (["n"], [(0,)])
+    assert c.query("EXPLAIN SELECT * FROM episodes")[1]
 
 
 HOLD_LOCK = textwrap.dedent("""

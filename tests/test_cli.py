@@ -49,6 +49,9 @@ def test_prepare_data_then_sql(workspace, tmp_path):
     assert out["csv"].read_text().splitlines()[0].replace('"', "") == "task,n,steps"
     assert pq.read_table(out["parquet"]).to_pylist() == rows
 
+    piped = runner.invoke(app, ["sql", query, "--json", "-"])  # `-`: the export alone, on stdout
+    assert piped.exit_code == 0 and json.loads(piped.stdout) == rows
+
     refused = runner.invoke(app, ["sql", "DROP TABLE episodes"])
     assert refused.exit_code == 2 and "read-only" in refused.output
     assert runner.invoke(app, ["sql", "SELECT count(*) FROM episodes"]).exit_code == 0
