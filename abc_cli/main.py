@@ -14,7 +14,7 @@ import typer
 from abc_cli.evaluation import real_eval as real_eval_app
 from abc_cli.evaluation import report as report_app
 from abc_cli.evaluation import sim_eval as sim_eval_command
-from abc_cli.output import console, fail, print_rows, print_table
+from abc_cli.output import EXIT_NOTHING_DONE, EXIT_SOME_FAILED, console, fail, print_rows, print_table
 from abc_cli.settings import config_options
 from abc_cli.sim import app as sim_app
 from abc_core.train.config import DaggerConfig, FinetuneConfig, TrainConfig
@@ -136,11 +136,19 @@ def prepare_data(paths: list[Path], format: Format = FORMAT_OPT, dataset: str | 
     """ingest → re-encode → index for each PATH."""
     _check_paths(paths, format)
     options = _options(mapping)
+    from flows.prepare_data import NothingPrepared
     from flows.prepare_data import prepare_data as flow
 
-    flow([str(p) for p in paths], format.value, dataset, task, category, options, val_fraction,
-         workers=workers, runner=runner.value, dask_address=dask_address, cache=cache)
+    try:
+        result = flow([str(p) for p in paths], format.value, dataset, task, category, options, val_fraction,
+                      workers=workers, runner=runner.value, dask_address=dask_address, cache=cache)
+    except NothingPrepared as e:
+        status()
+        fail(str(e), EXIT_NOTHING_DONE)
     status()
+    if result["summary"]["failures"]:
+        fail(f"failed episodes: {result['summary']['failures']} (listed above with their reasons); the others are "
+             "ready", EXIT_SOME_FAILED)
 
 
 @app.command()

@@ -1,4 +1,4 @@
-"""What every `abc` command prints: tables, and errors that end the command with exit code 2. Everything is
+"""What every `abc` command prints: tables, and errors that end the command with its exit code. Everything is
 printed as text, never as Rich markup: a cell or a message can hold a path, an error or a query's result, and
 `[/abs/path]` is not a closing tag."""
 
@@ -14,9 +14,15 @@ from rich.text import Text
 console = Console(markup=False, emoji=False)
 
 
-def fail(message: str) -> None:
+#: exit codes: 0 everything asked for was done; 2 refused (bad arguments, nothing started)
+EXIT_REFUSED = 2
+EXIT_SOME_FAILED = 3  #: done, but some episodes failed (the summary lists them with their reasons)
+EXIT_NOTHING_DONE = 4  #: nothing could be done (no usable episode)
+
+
+def fail(message: str, code: int = EXIT_REFUSED) -> None:
     typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
+    raise typer.Exit(code)
 
 
 def print_table(columns: Sequence[str], rows: Sequence[Sequence], title: str | None = None) -> None:

@@ -11,6 +11,10 @@ from flows.reencode import reencode_with
 from tasks.summary import publish_summary
 
 
+class NothingPrepared(RuntimeError):
+    """Not one episode of the datasets is usable: the flow run fails (the failures stay recorded)."""
+
+
 @flow(name="prepare-data")
 def prepare_data(paths: list[str], format: str = "auto", dataset: str | None = None, task: str | None = None,
                  category: str | None = None, options: dict | None = None, val_fraction: float = 0.1,
@@ -21,4 +25,7 @@ def prepare_data(paths: list[str], format: str = "auto", dataset: str | None = N
     encoded = [reencode_with(runner, workers, dask_address)(ds, image_size, workers, cache) for ds in datasets]
     indexed = [index(ds) for ds in datasets]
     summary = publish_summary(str(Workspace.from_env().catalog_path), datasets)
+    if not any(r["status"] == "indexed" for r in summary["by_status"]):
+        raise NothingPrepared(f"{', '.join(datasets) or 'no dataset'}: no usable episode ({summary['failures']} "
+                              "failed, `abc status` says why)")
     return {"datasets": datasets, "ingest": ingested, "reencode": encoded, "index": indexed, "summary": summary}

@@ -93,3 +93,24 @@ def test_each_broken_episode_json_fails_its_own_episode_with_the_reason_and_the_
     assert "no 'task'" in reasons[ids[1]] and "yesterday" in reasons[ids[2]] and "'x'" in reasons[ids[3]]
     assert all(f"episode_{i}" in reasons[i] and str(folders[k + 1]) in reasons[i] for k, i in enumerate(ids[1:]))
     assert "cannot decode a camera video" in reasons[ids[4]] and camera.name in reasons[ids[4]]
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_prepare_data_exit_codes_say_whether_everything_some_or_nothing_was_done(workspace, tmp_path):
+    from typer.testing import CliRunner
+
+    from abc_cli.main import app
+    from abc_cli.output import EXIT_NOTHING_DONE, EXIT_SOME_FAILED
+
+    runner = CliRunner()
+    folders = synthetic.write_dataset(tmp_path / "raw", episodes=2, seconds=1.0, size=(64, 48), seed=5)
+    args = ["prepare-data", str(tmp_path / "raw"), "--format", "recorder", "--dataset", "raw"]
+    assert runner.invoke(app, args).exit_code == 0
+    meta = json.loads((folders[1] / "episode.json").read_text())
+    (folders[1] / "episode.json").write_text(json.dumps({**meta, "episode_id": "../x"}))
+    some = runner.invoke(app, [*args[:-1], "raw2"])
+    assert some.exit_code == EXIT_SOME_FAILED and "failed episodes: 1" in some.output, some.output
+    for folder in folders:  # now every episode of a third dataset is broken
+        (folder / "episode.json").write_text("{not json")
+    nothing = runner.invoke(app, [*args[:-1], "raw3"])
+    assert nothing.exit_code == EXIT_NOTHING_DONE and "raw3: no usable episode (2 failed" in nothing.output
