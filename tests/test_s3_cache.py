@@ -107,6 +107,24 @@ def test_reencode_to_s3_then_index_and_train_from_it(s3, tmp_path, monkeypatch, 
     assert ds[3]["images"].shape == (3, 3, 224, 224)
 
 
+def test_a_wrong_key_fails_each_upload_at_once_and_leaves_nothing_behind(s3, tmp_path, monkeypatch, prefect_harness):
+    monkeypatch.setenv("ABC_HOME", str(tmp_path / "ws"))
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "not-the-secret")
+    from abc_core.video import storage
+    from flows.prepare_data import NothingPrepared, prepare_data
+
+    waits = []
+    monkeypatch.setattr(storage.time, "sleep", waits.append)  # a retry would wait first
+    synthetic.write_dataset(tmp_path / "rec", episodes=2, seconds=1.0)
+    with pytest.raises(NothingPrepared, match="no usable episode"):
+        prepare_data([str(tmp_path / "rec")], "recorder", "rec", cache=f"s3://{BUCKET}/prefix", val_fraction=0.0)
+    rows = Catalog(tmp_path / "ws" / "catalog.duckdb").episodes("rec")
+    assert [r["failed_stage"] for r in rows] == ["reencode", "reencode"]
+    assert all("access denied" in r["error"] and "check the S3 credentials" in r["error"] for r in rows)
+    assert waits == []  # refused credentials are not retried
+    assert not list((tmp_path / "ws" / "cache" / "rec").rglob("episode_*"))  # no local leftovers
+
+
 def test_server_gone_mid_read_fails_after_bounded_retries(s3, episode):
     _, uri = episode
     reader = FrameReader(uri)

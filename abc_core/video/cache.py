@@ -121,10 +121,12 @@ def folder_bytes(folder: Path) -> int:
 
 
 def publish(local: Path, prefix_uri: str, *, client=None) -> str:
-    """Upload a finished local episode folder to `prefix_uri` (metadata last, so it marks a complete episode),
-    then remove the local copy; returns the episode's URI."""
-    upload_folder(local, prefix_uri, last=METADATA, client=client)
-    shutil.rmtree(local)
+    """Upload a finished local episode folder to `prefix_uri` (metadata last, so it marks a complete episode);
+    the local copy is removed, whether the upload succeeded or failed; returns the episode's URI."""
+    try:
+        upload_folder(local, prefix_uri, last=METADATA, client=client)
+    finally:  # uploaded, or failed for good: the local copy goes either way (a rerun encodes the episode again)
+        shutil.rmtree(local, ignore_errors=True)
     return prefix_uri
 
 

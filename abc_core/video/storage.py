@@ -64,7 +64,11 @@ _TRANSIENT_CODES = {"500", "502", "503", "504", "SlowDown", "InternalError", "Re
 
 def _s3_error(e: Exception, location: S3Location) -> SourceError | None:
     """A clear, permanent error for `e`, or None when it is worth retrying."""
+    from boto3.exceptions import S3UploadFailedError
     from botocore.exceptions import ClientError, NoCredentialsError, PartialCredentialsError
+
+    while isinstance(e, S3UploadFailedError) and (e.__cause__ or e.__context__):  # boto3 wraps the S3 error
+        e = e.__cause__ or e.__context__
 
     if isinstance(e, NoCredentialsError | PartialCredentialsError):
         return SourceError(f"{location}: no S3 credentials (set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY)")
