@@ -3,12 +3,35 @@
 from __future__ import annotations
 
 import os
+import shutil
+import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 from abc_core.episode import check_id, episode_folder
 
 DEFAULT_HOME = Path("~/.abc")
+TEMP_PREFIXES = (".tmp-", ".old-")  #: what an atomic write leaves behind when it is killed half-way
+STALE_AFTER_S = 3600.0  #: a temporary older than this belongs to no write still running
+
+
+def remove_stale_temps(folders: Iterable[Path], older_than_s: float = STALE_AFTER_S) -> list[Path]:
+    """Remove the temporaries (`.tmp-*`, `.old-*`) that killed or failed writes left in `folders`, once they are
+    older than `older_than_s` (a younger one may be another run's write in progress). Returns what went."""
+    removed = []
+    deadline = time.time() - older_than_s
+    for folder in folders:
+        if not Path(folder).is_dir():
+            continue
+        for entry in os.scandir(folder):
+            if entry.name.startswith(TEMP_PREFIXES) and entry.stat(follow_symlinks=False).st_mtime < deadline:
+                if entry.is_dir(follow_symlinks=False):
+                    shutil.rmtree(entry.path, ignore_errors=True)
+                else:
+                    os.unlink(entry.path)
+                removed.append(Path(entry.path))
+    return removed
 
 
 class Under:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from prefect import flow, get_run_logger
 
 from abc_core.video.storage import join_uri
-from abc_core.workspace import Workspace
+from abc_core.workspace import Workspace, remove_stale_temps
 from catalog import Catalog
 from tasks.fanout import fan_out, task_runner
 from tasks.reencode import reencode_episode
@@ -27,6 +27,9 @@ def reencode(dataset: str | None = None, image_size: int = 224, workers: int = 2
     for name in {r["dataset"] for r in todo} | ({dataset} if dataset else set()):
         root = join_uri(cache, name) if cache else catalog.dataset(name)["cache_uri"] or str(ws.dataset_cache(name))
         catalog.set_cache_uri(name, root)
+        local = ws.dataset_cache(name)  # S3 caches encode here first, too
+        for stale in remove_stale_temps([local, *(p for p in local.glob("*") if p.is_dir())]):
+            logger.info("removed %s, left by an interrupted write", stale)
     datasets = {d: catalog.dataset(d) for d in {r["dataset"] for r in todo}}
     logger.info("re-encoding %d episodes with %d workers", len(todo), workers)
     # With several episodes at once, one x264 thread each keeps the cores busy without oversubscribing them.

@@ -114,3 +114,37 @@ def test_prepare_data_exit_codes_say_whether_everything_some_or_nothing_was_done
         (folder / "episode.json").write_text("{not json")
     nothing = runner.invoke(app, [*args[:-1], "raw3"])
     assert nothing.exit_code == EXIT_NOTHING_DONE and "raw3: no usable episode (2 failed" in nothing.output
+
+
+def test_stale_temporaries_are_removed_and_young_ones_kept(tmp_path):
+    import os
+
+    from abc_core.workspace import STALE_AFTER_S, remove_stale_temps
+
+    split = tmp_path / "cache" / "d" / "train"
+    (split / "episode_0001").mkdir(parents=True)
+    stale = [split / ".tmp-episode_0002-1a2b3c4d", split / ".old-episode_0001-5e6f7a8b"]
+    for folder in stale:
+        folder.mkdir()
+        (folder / "part.mp4").write_bytes(b"half an episode")
+    young = split / ".tmp-episode_0003-9c0d1e2f"  # another run's write, still going
+    young.mkdir()
+    an_hour_ago = os.path.getmtime(young) - STALE_AFTER_S - 1
+    for path in (*stale, split / "episode_0001"):
+        os.utime(path, (an_hour_ago, an_hour_ago))
+    assert sorted(remove_stale_temps([split, tmp_path / "nowhere"])) == sorted(stale)
+    assert sorted(p.name for p in split.iterdir()) == [young.name, "episode_0001"]
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_reencode_clears_what_a_killed_run_left_in_the_cache(workspace, tmp_path):
+    import os
+
+    from flows.prepare_data import prepare_data
+
+    synthetic.write_dataset(tmp_path / "raw", episodes=1, seconds=1.0, size=(64, 48), seed=6)
+    left = workspace.dataset_cache("raw") / "train" / ".tmp-episode_0000-deadbeef"
+    left.mkdir(parents=True)
+    os.utime(left, (0, 0))
+    prepare_data([str(tmp_path / "raw")], "recorder", "raw", val_fraction=0.0)
+    assert not left.exists()

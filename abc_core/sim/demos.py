@@ -20,6 +20,7 @@ from abc_core.formats.recorder import EpisodeRecorder
 from abc_core.sim import DEMO_SEED
 from abc_core.sim.env import RolloutVideo, SimEnv, StepInfo, make_env
 from abc_core.sim.experts import STYLES, Driver, expert_for, style
+from abc_core.workspace import remove_stale_temps
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,7 @@ def generate(task: str, episodes: int, out: Path, operators: int = len(STYLES), 
         raise ValueError(f"operators {operators}: expected 1 to {len(STYLES)} ({', '.join(STYLES)})")
     names = list(STYLES)[:operators]
     specs = [DemoSpec(task, seed + i, names[i % operators], **spec_options) for i in range(episodes)]
+    remove_stale_temps([out / task])  # episodes a killed run was recording
     todo = [s for s in specs if not (episode_folder(out / task, s.episode_id) / "episode.json").is_file()]
     workers = workers or min(len(todo), multiprocessing.cpu_count()) or 1
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc=f"sim demos ({task})", unit="ep",

@@ -41,6 +41,7 @@ from abc_core.plots import pyplot, save_png
 from abc_core.train.checkpoint import EMA_WEIGHTS, latest, load_checkpoint, save_checkpoint, step_dir
 from abc_core.train.config import TrainConfig
 from abc_core.train.job import TrainJob
+from abc_core.workspace import remove_stale_temps
 
 log = logging.getLogger(__name__)
 VAL_NOISE_SEED = 1234  #: the noise of every offline evaluation, so that its numbers compare across steps
@@ -320,6 +321,9 @@ class Trainer:
 
     def _run(self) -> dict:
         cfg, job = self.cfg, self.job
+        if self.main:
+            for stale in remove_stale_temps([self.run_dir / "checkpoints"]):
+                log.info("removed %s, left by an interrupted checkpoint write", stale)
         self._build()
         norm = NormStats.load(Path(job.norm_stats))
         idle = [layout.JOINT_NAMES[i] for i in np.flatnonzero(norm.actions.near_constant)]
