@@ -120,6 +120,7 @@ def plot(curves: dict[str, list[tuple[float, tuple]]], flat: dict[str, tuple], t
     for (name, s), style in zip(flat.items(), ("--", ":"), strict=False):
         ax.axhline(100 * s[1], linestyle=style, color="grey", label=f"{name} ({s[1]:.0%})")
     ax.set(xlabel="training CPU-minutes", ylabel="strict success on held-out seeds (%)", ylim=(-3, 103), title=title)
+    ax.set_xlim(left=0)
     ax.legend(loc="best")
     ax.grid(alpha=0.3)
     fig.tight_layout()

@@ -52,8 +52,9 @@ def cache(tmp_path_factory):
 
 def job(tmp_path, cache, name="run", **train):
     refs, norm = cache
-    config = TrainConfig(**{"steps": 6, "batch_size": 4, "warmup_steps": 2, "eval_every": 3, "checkpoint_every": 3,
-                            "keep_best": 1, "val_batches": 1, "log_every": 1, "augment": True, **train})
+    config = TrainConfig(**{"steps": 6, "batch_size": 4, "lr": 1e-4, "warmup_steps": 2, "schedule": "constant",
+                            "freeze_text": False, "eval_every": 3, "checkpoint_every": 3, "keep_best": 1,
+                            "val_batches": 1, "log_every": 1, "augment": True, **train})
     return TrainJob(run_id=name, run_dir=str(tmp_path / name), policy=MICRO, train=config, train_episodes=refs,
                     val_episodes=refs[2:], norm_stats=str(norm))
 
@@ -90,10 +91,11 @@ def test_a_run_records_checkpoints_metrics_and_curves(tmp_path, cache):
 
 
 def test_resume_after_a_kill_is_exact(tmp_path, cache):
-    straight = job(tmp_path, cache, "straight", checkpoint_every=2, keep_best=3)
+    recipe = {"checkpoint_every": 2, "keep_best": 3, "schedule": "cosine", "freeze_text": True}  # tiny's
+    straight = job(tmp_path, cache, "straight", **recipe)
     train(straight, progress=False, recorder=recorded(tmp_path))
 
-    killed = job(tmp_path, cache, "killed", checkpoint_every=2, keep_best=3)
+    killed = job(tmp_path, cache, "killed", **recipe)
     spec = killed.save(tmp_path / "killed.json")
     proc = subprocess.Popen([sys.executable, "-m", "abc_core.train", str(spec), "--no-progress"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

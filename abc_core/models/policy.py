@@ -185,10 +185,10 @@ class ABCPolicy(nn.Module):
         if any(p.requires_grad for p in self.text.parameters()):
             self._prompt_cache.clear()
             return self.text(prompts)
-        new = [p for p in dict.fromkeys(prompts) if p not in self._prompt_cache]
-        if new:
-            with torch.no_grad():
-                self._prompt_cache.update(zip(new, self.text(new), strict=True))
+        with torch.no_grad():  # one prompt at a time: its embedding must not depend on what it was batched with
+            for p in dict.fromkeys(prompts):
+                if p not in self._prompt_cache:
+                    self._prompt_cache[p] = self.text([p])[0]
         return torch.stack([self._prompt_cache[p] for p in prompts])
 
     def _load_from_state_dict(self, *args, **kwargs):
