@@ -64,6 +64,23 @@ class Mlp(nn.Module):
         return self.fc2(x)
 
 
+class PixelInput(nn.Module):
+    """What a vision encoder does to its images first: resize to its square size (antialiased), then standardize
+    with the statistics its weights expect."""
+
+    def __init__(self, size: int, mean: tuple[float, float, float], std: tuple[float, float, float]):
+        super().__init__()
+        self.size = size
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if images.shape[-1] != self.size or images.shape[-2] != self.size:
+            images = F.interpolate(images, size=(self.size, self.size), mode="bilinear", antialias=True,
+                                   align_corners=False)
+        return (images - self.mean) / self.std
+
+
 def sinusoidal(t: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
     """Sinusoidal features of `t` (any shape) with `dim` channels: (..., dim)."""
     half = dim // 2

@@ -12,6 +12,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from abc_core.models.layers import PixelInput
+
 READOUTS = ("spatial_softmax", "attention")
 
 
@@ -121,17 +123,12 @@ class ResNet(nn.Module):
         self.readout = (SpatialSoftmax(cin, c.keypoints, c.width) if c.readout == "spatial_softmax"
                         else MapTokens(cin, c.map_size ** 2, c.width))
         self.norm = nn.LayerNorm(c.width)
-        self.register_buffer("mean", torch.tensor(c.mean).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(c.std).view(1, 3, 1, 1), persistent=False)
+        self.pixels = PixelInput(c.image_size, c.mean, c.std)
 
     @property
     def width(self) -> int:
         return self.config.width
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        c = self.config
-        if images.shape[-1] != c.image_size or images.shape[-2] != c.image_size:
-            images = F.interpolate(images, size=(c.image_size, c.image_size), mode="bilinear", antialias=True,
-                                   align_corners=False)
-        tokens = self.norm(self.readout(self.stages(self.stem((images - self.mean) / self.std))))
+        tokens = self.norm(self.readout(self.stages(self.stem(self.pixels(images)))))
         return tokens.mean(1), tokens

@@ -9,10 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from abc_core.models.layers import Attention, Mlp
+from abc_core.models.layers import Attention, Mlp, PixelInput
 
 
 @dataclass(frozen=True)
@@ -130,8 +129,7 @@ class ViT(nn.Module):
         self.pre_norm = nn.LayerNorm(c.width, eps=c.eps) if c.pre_norm else nn.Identity()
         self.blocks = nn.ModuleList(Block(c) for _ in range(c.depth))
         self.norm = nn.LayerNorm(c.width, eps=c.eps)
-        self.register_buffer("mean", torch.tensor(c.mean).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(c.std).view(1, 3, 1, 1), persistent=False)
+        self.pixels = PixelInput(c.image_size, c.mean, c.std)
 
     @property
     def width(self) -> int:
@@ -139,10 +137,7 @@ class ViT(nn.Module):
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         c = self.config
-        if images.shape[-1] != c.image_size or images.shape[-2] != c.image_size:
-            images = F.interpolate(images, size=(c.image_size, c.image_size), mode="bilinear", antialias=True,
-                                   align_corners=False)
-        x = self.patch_embed((images - self.mean) / self.std)
+        x = self.patch_embed(self.pixels(images))
         x = torch.cat([self.cls_token.expand(len(x), -1, -1), x], dim=1)
         if self.pos_embed is not None:
             x = x + self.pos_embed
