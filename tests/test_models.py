@@ -9,7 +9,15 @@ import torch
 from safetensors.torch import save_file
 
 from abc_core.models.dit import HeadConfig
-from abc_core.models.policy import ABCPolicy, PolicyConfig, compose_prompt, count_parameters, head_parameters, preset
+from abc_core.models.policy import (
+    CONDITIONINGS,
+    ABCPolicy,
+    PolicyConfig,
+    compose_prompt,
+    count_parameters,
+    head_parameters,
+    preset,
+)
 from abc_core.models.resnet import ResNetConfig, SpatialSoftmax
 from abc_core.models.text import ClipTokenizer, byte_characters, load_clip_text
 from abc_core.models.vit import CLIP_MEAN, CLIP_STD, VIT_PRESETS, Rope2D, ViT, ViTConfig
@@ -234,7 +242,8 @@ def test_time_convention_is_one_for_noise():
     draws.prefix_len.zero_()
     draws.t.fill_(1.0)
     x_t, t_tok, target, _ = policy.flow_inputs(actions, draws)
-    assert torch.equal(x_t, draws.noise) and torch.equal(target, draws.noise - actions) and (t_tok == 1).all()
+    noise = draws.noise[:, 0]  # one draw per sample
+    assert torch.equal(x_t, noise) and torch.equal(target, noise - actions) and (t_tok == 1).all()
     draws.t.fill_(0.0)
     assert torch.equal(policy.flow_inputs(actions, draws)[0], actions)
 
@@ -258,6 +267,29 @@ def test_the_loss_ignores_prefix_targets(monkeypatch):
     assert policy.loss(data, draws).item() == pytest.approx(base, rel=1e-6)
     monkeypatch.setattr(policy, "flow_inputs", shifted("postfix"))
     assert policy.loss(data, draws).item() > base + 100
+
+
+@pytest.mark.parametrize("conditioning", CONDITIONINGS)
+def test_k_flow_draws_share_one_encoding_and_average_their_losses(monkeypatch, conditioning):
+    """k draws per sample: the encoder runs once per observation, and the loss is the mean of the k losses each
+    draw would give alone (the same draws, with the same weights, in a one-draw policy)."""
+    torch.manual_seed(0)
+    policy = micro_policy(flow_draws=4, conditioning=conditioning)
+    data = batch(b=6)
+    draws = policy.draw(6, torch.Generator().manual_seed(5))
+    assert draws.noise.shape == (6, 4, 8, 14) and draws.t.shape == (6, 4) and draws.operator.shape == (6,)
+    encoded = []
+    original = policy.vision.forward
+    monkeypatch.setattr(policy.vision, "forward", lambda x: encoded.append(len(x)) or original(x))
+    loss = policy.loss(data, draws)
+    assert encoded == [6 * 3]  # one pass over each sample's three cameras, not one per draw
+    single = replace(policy.config, flow_draws=1)
+    policy.config = single
+    alone = [policy.loss(data, replace(draws, **{f: getattr(draws, f)[:, j: j + 1] for f in (
+        "noise", "t", "prefix_len", "jitter")})) for j in range(4)]
+    assert loss.item() == pytest.approx(torch.stack(alone).mean().item(), rel=1e-5)
+    with pytest.raises(ValueError, match="flow_draws"):
+        replace(single, flow_draws=0)
 
 
 def test_flow_matching_learns_a_chunk_and_the_sampler_pins_the_prefix():

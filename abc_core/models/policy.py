@@ -39,6 +39,7 @@ class PolicyConfig:
     max_prefix: int = 7  #: training-time RTC draws a prefix length from 0..max_prefix per sample
     prefix_noise: float = 0.05
     time_alpha: float = 1.0  #: flow times drawn from Beta(time_alpha, 1): 1 is uniform; above 1 favours noisy times
+    flow_draws: int = 1  #: (ε, t) draws per training sample, all on one encoding of its observation (ABC-VLA's k)
     p_operator: float = 0.2  #: conditioning dropout: operator id appended to the prompt with this probability
     p_subtask: float = 0.2  #: subtask appended (where annotated)
     p_drop_proprio: float = 0.1
@@ -53,6 +54,8 @@ class PolicyConfig:
             raise ValueError(f"max_prefix {self.max_prefix}: expected 0..{self.chunk - 1}")
         if self.time_alpha <= 0:
             raise ValueError(f"time_alpha {self.time_alpha}: expected > 0")
+        if self.flow_draws < 1:
+            raise ValueError(f"flow_draws {self.flow_draws}: expected >= 1")
         if self.vision_weights and self.vision.kind != "vit":
             raise ValueError(f"vision_weights {self.vision_weights}: pretrained weights are for a ViT backbone, "
                              f"not {self.vision.kind}")
@@ -143,12 +146,12 @@ def compose_prompt(prompt: str, operator: str = "", subtask: str = "") -> str:
 
 @dataclass
 class Draws:
-    """A training batch's random choices (rows = samples)."""
+    """A training batch's random choices (rows = samples; k = the config's flow draws per sample)."""
 
-    noise: torch.Tensor  # (B, chunk, A) ε
-    t: torch.Tensor  # (B,) flow time of the postfix
-    prefix_len: torch.Tensor  # (B,) d in 0..max_prefix
-    jitter: torch.Tensor  # (B, chunk, A) prefix_noise · N(0, 1)
+    noise: torch.Tensor  # (B, k, chunk, A) ε
+    t: torch.Tensor  # (B, k) flow time of the postfix
+    prefix_len: torch.Tensor  # (B, k) d in 0..max_prefix
+    jitter: torch.Tensor  # (B, k, chunk, A) prefix_noise · N(0, 1)
     drop_proprio: torch.Tensor  # (B,) bool
     operator: torch.Tensor  # (B,) bool: append the operator id
     subtask: torch.Tensor  # (B,) bool: append the subtask
@@ -223,12 +226,13 @@ class ABCPolicy(nn.Module):
     def draw(self, batch_size: int, generator: torch.Generator | None = None) -> Draws:
         """The random choices of one training batch. A function of the generator alone, so DDP ranks can each
         take their rows of one global draw, and a resumed run draws what the uninterrupted one would have."""
-        c, b, shape = self.config, batch_size, (batch_size, self.config.chunk, self.config.action_dim)
+        c, b = self.config, batch_size
+        k, shape = c.flow_draws, (batch_size, c.flow_draws, c.chunk, c.action_dim)
         # Beta(α, 1) by its inverse CDF: near t = 1 the chunk can only come from the observation, so more draws
         # there teach the conditioning sooner
-        t = torch.rand(b, generator=generator) ** (1 / c.time_alpha)
+        t = torch.rand(b, k, generator=generator) ** (1 / c.time_alpha)
         return Draws(noise=torch.randn(shape, generator=generator), t=t,
-                     prefix_len=torch.randint(0, c.max_prefix + 1, (b,), generator=generator),
+                     prefix_len=torch.randint(0, c.max_prefix + 1, (b, k), generator=generator),
                      jitter=c.prefix_noise * torch.randn(shape, generator=generator),
                      drop_proprio=torch.rand(b, generator=generator) < c.p_drop_proprio,
                      operator=torch.rand(b, generator=generator) < c.p_operator,
@@ -236,13 +240,16 @@ class ABCPolicy(nn.Module):
 
     def flow_inputs(self, actions: torch.Tensor, draws: Draws) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
                                                                           torch.Tensor]:
-        """(x_t, per-token t, target u = ε − a, in-prefix mask) for clean chunks `actions` (B, T, A): the first d
-        actions of each sample are given clean (t = 0, plus the small jitter), the rest at that sample's t."""
-        b, horizon, _ = actions.shape
+        """(x_t, per-token t, target u = ε − a, in-prefix mask) for clean chunks `actions` (B, T, A), with B·k rows:
+        sample i's k draws are rows i·k .. i·k + k − 1. The first d actions of a draw are given clean (t = 0, plus
+        the small jitter), the rest at that draw's t."""
+        k, horizon = draws.t.shape[1], actions.shape[1]
         device = actions.device
-        noise, jitter = draws.noise[:, :horizon].to(device), draws.jitter[:, :horizon].to(device)
-        in_prefix = torch.arange(horizon, device=device)[None] < draws.prefix_len.to(device)[:, None]
-        t_tok = torch.where(in_prefix, 0.0, draws.t.to(device)[:, None].expand(b, horizon))
+        actions = actions.repeat_interleave(k, 0)
+        noise = draws.noise[:, :, :horizon].flatten(0, 1).to(device)
+        jitter = draws.jitter[:, :, :horizon].flatten(0, 1).to(device)
+        in_prefix = torch.arange(horizon, device=device)[None] < draws.prefix_len.flatten().to(device)[:, None]
+        t_tok = torch.where(in_prefix, 0.0, draws.t.flatten().to(device)[:, None].expand(len(actions), horizon))
         x_t = (1 - t_tok[..., None]) * actions + t_tok[..., None] * noise
         x_t = torch.where(in_prefix[..., None], actions + jitter, x_t)
         return x_t, t_tok, noise - actions, in_prefix
@@ -253,8 +260,9 @@ class ABCPolicy(nn.Module):
 
     def loss(self, batch: dict, draws: Draws | None = None) -> torch.Tensor:
         """Flow-matching loss with training-time RTC on a batch from `ChunkDataset`: the squared error of the
-        predicted velocity on each sample's postfix (inside the episode), averaged per sample, then over samples
-        (so equal DDP shards average to the global batch's loss)."""
+        predicted velocity on each draw's postfix (inside the episode), averaged per draw, then over draws and
+        samples (so equal DDP shards average to the global batch's loss). The observation is encoded once for
+        its k draws: the head sees k noisy chunks per encoder pass, where the encoder is most of the cost."""
         actions = batch["actions"]
         draws = draws or self.draw(len(actions))
         prompts = [compose_prompt(p, o if op else "", s if sub else "")
@@ -262,8 +270,12 @@ class ABCPolicy(nn.Module):
                                                draws.operator.tolist(), draws.subtask.tolist(), strict=True)]
         cond = self.encode(batch["images"], batch["state"], prompts, draws.drop_proprio.to(actions.device))
         x_t, t_tok, target, in_prefix = self.flow_inputs(actions, draws)
+        k = draws.t.shape[1]
+        if k > 1:
+            cond = Conditioning(cond.vector.repeat_interleave(k, 0),
+                                None if cond.memory is None else cond.memory.repeat_interleave(k, 0))
         error = F.mse_loss(self.velocity(x_t, t_tok, cond), target, reduction="none").mean(-1)
-        weight = (~in_prefix & ~batch["action_is_pad"].to(actions.device)).float()
+        weight = (~in_prefix & ~batch["action_is_pad"].to(actions.device).repeat_interleave(k, 0)).float()
         per_sample = (error * weight).sum(1) / weight.sum(1).clamp(min=1.0)
         return per_sample.mean()
 
