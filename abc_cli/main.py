@@ -97,6 +97,21 @@ CACHE_OPT = typer.Option(None, "--cache", help="s3://bucket/prefix to keep the t
                          "variables and AWS_ENDPOINT_URL configure the client)")
 
 
+def _run_stage(flow, *args) -> None:
+    """Run a data flow and print its result. Exit EXIT_NOTHING_DONE when it could do nothing, EXIT_SOME_FAILED
+    when some episodes failed (they are recorded in the catalog with their reasons)."""
+    from flows.outcome import NothingDone
+
+    try:
+        result = flow(*args)
+    except NothingDone as e:
+        fail(str(e), EXIT_NOTHING_DONE)
+    console.print(result)
+    if result["failed"]:
+        fail(f"failed episodes: {result['failed']} (`abc status` lists them with their reasons); the others are "
+             "done", EXIT_SOME_FAILED)
+
+
 @app.command()
 def ingest(path: Path, format: Format = FORMAT_OPT, dataset: str | None = DATASET_OPT, task: str | None = TASK_OPT,
            category: str | None = CATEGORY_OPT, mapping: Path | None = MAPPING_OPT,
@@ -106,7 +121,7 @@ def ingest(path: Path, format: Format = FORMAT_OPT, dataset: str | None = DATASE
     options = _options(mapping)
     from flows.ingest import ingest as flow
 
-    console.print(flow(str(path), format.value, dataset, task, category, options, val_fraction))
+    _run_stage(flow, str(path), format.value, dataset, task, category, options, val_fraction)
 
 
 @app.command()
@@ -116,7 +131,7 @@ def reencode(dataset: str | None = DATASET_OPT, workers: int = WORKERS_OPT, runn
     """Write the training cache of every ingested episode."""
     from flows.reencode import reencode_with
 
-    console.print(reencode_with(runner.value, workers, dask_address)(dataset, image_size, workers, cache))
+    _run_stage(reencode_with(runner.value, workers, dask_address), dataset, image_size, workers, cache)
 
 
 @app.command()
@@ -124,7 +139,7 @@ def index(dataset: str | None = DATASET_OPT) -> None:
     """Verify encoded episodes through the frame index and refresh norm stats."""
     from flows.index import index as flow
 
-    console.print(flow(dataset))
+    _run_stage(flow, dataset)
 
 
 @app.command("prepare-data")
@@ -136,13 +151,13 @@ def prepare_data(paths: list[Path], format: Format = FORMAT_OPT, dataset: str | 
     """ingest → re-encode → index for each PATH."""
     _check_paths(paths, format)
     options = _options(mapping)
-    from flows.prepare_data import NothingPrepared
+    from flows.outcome import NothingDone
     from flows.prepare_data import prepare_data as flow
 
     try:
         result = flow([str(p) for p in paths], format.value, dataset, task, category, options, val_fraction,
                       workers=workers, runner=runner.value, dask_address=dask_address, cache=cache)
-    except NothingPrepared as e:
+    except NothingDone as e:
         status()
         fail(str(e), EXIT_NOTHING_DONE)
     status()

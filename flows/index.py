@@ -6,6 +6,7 @@ from prefect import flow, get_run_logger
 
 from abc_core.workspace import Workspace
 from catalog import Catalog
+from flows.outcome import check_done
 from tasks.fanout import fan_out
 from tasks.index import index_episode, norm_stats, record_indexed
 
@@ -33,4 +34,5 @@ def index(dataset: str | None = None, samples: int = 8) -> dict:
     stale = [ds for ds in ([dataset] if dataset else catalog.datasets())
              if (ds in indexed or not ws.norm_stats_path(ds).exists()) and catalog.episodes(ds, "indexed")]
     stats = [norm_stats(str(ws.root), ds) for ds in stale]
+    check_done("index", sum(map(len, indexed.values())), failed, dataset)
     return {"indexed": sum(map(len, indexed.values())), "failed": failed, "norm_stats": stats}

@@ -12,6 +12,7 @@ from abc_core.formats import detect_format, get_format
 from abc_core.formats.source import source_uri
 from abc_core.workspace import Workspace
 from catalog import Catalog
+from flows.outcome import NothingDone, check_done
 from tasks.fanout import fan_out
 from tasks.ingest import discover_episodes, ingest_episode
 
@@ -36,6 +37,8 @@ def ingest(path: str, format: str = "auto", dataset: str | None = None, task: st
     catalog = Catalog(Workspace.from_env().create().catalog_path)
     catalog.ensure_dataset(dataset, format, source_uri(root), options, val_fraction)
     uris = discover_episodes(str(root), format, options)
+    if not uris:
+        raise NothingDone(f"{root}: no {format} episodes found", dataset)
     done = {r["source_uri"] for r in catalog.episodes(dataset) if r["status"] != "failed"}
     todo = [u for u in uris if u not in done]
     logger.info("%s: %d %s episodes found, %d already ingested", dataset, len(uris), format, len(uris) - len(todo))
@@ -44,5 +47,6 @@ def ingest(path: str, format: str = "auto", dataset: str | None = None, task: st
     failed = [r for r in results if r["status"] == "failed"]
     for r in failed:
         logger.warning("failed: %s", r["error"])
+    check_done("ingest", len(results) - len(failed) + len(uris) - len(todo), len(failed), dataset)
     return {"dataset": dataset, "format": format, "found": len(uris), "ingested": len(results) - len(failed),
             "skipped": len(uris) - len(todo), "failed": len(failed)}

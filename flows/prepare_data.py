@@ -2,17 +2,24 @@
 
 from __future__ import annotations
 
-from prefect import flow
+from prefect import flow, get_run_logger
 
 from abc_core.workspace import Workspace
 from flows.index import index
 from flows.ingest import ingest
+from flows.outcome import NothingDone
 from flows.reencode import reencode_with
 from tasks.summary import publish_summary
 
 
-class NothingPrepared(RuntimeError):
-    """Not one episode of the datasets is usable: the flow run fails (the failures stay recorded)."""
+def _stage(run, *args) -> dict | None:
+    """A stage's result; None when it could do nothing (its run failed, its failures are recorded), and the
+    rest of the data goes on."""
+    try:
+        return run(*args)
+    except NothingDone as e:
+        get_run_logger().warning("%s", e)
+        return None
 
 
 @flow(name="prepare-data")
@@ -20,12 +27,21 @@ def prepare_data(paths: list[str], format: str = "auto", dataset: str | None = N
                  category: str | None = None, options: dict | None = None, val_fraction: float = 0.1,
                  image_size: int = 224, workers: int = 2, runner: str = "threads",
                  dask_address: str | None = None, cache: str | None = None) -> dict:
-    ingested = [ingest(p, format, dataset, task, category, options, val_fraction) for p in paths]
-    datasets = sorted({r["dataset"] for r in ingested})
-    encoded = [reencode_with(runner, workers, dask_address)(ds, image_size, workers, cache) for ds in datasets]
-    indexed = [index(ds) for ds in datasets]
+    """Fails (`NothingDone`) when not one episode of the datasets is usable at the end."""
+    ingested, datasets = [], set()
+    for p in paths:
+        try:
+            ingested.append(ingest(p, format, dataset, task, category, options, val_fraction))
+            datasets.add(ingested[-1]["dataset"])
+        except NothingDone as e:
+            get_run_logger().warning("%s", e)
+            datasets |= {e.dataset} - {None}
+    datasets = sorted(datasets)
+    encoded = [_stage(reencode_with(runner, workers, dask_address), ds, image_size, workers, cache)
+               for ds in datasets]
+    indexed = [_stage(index, ds) for ds in datasets]
     summary = publish_summary(str(Workspace.from_env().catalog_path), datasets)
     if not any(r["status"] == "indexed" for r in summary["by_status"]):
-        raise NothingPrepared(f"{', '.join(datasets) or 'no dataset'}: no usable episode ({summary['failures']} "
-                              "failed, `abc status` says why)")
+        raise NothingDone(f"{', '.join(datasets) or 'no dataset'}: no usable episode ({summary['failures']} "
+                          "failed, `abc status` says why)")
     return {"datasets": datasets, "ingest": ingested, "reencode": encoded, "index": indexed, "summary": summary}

@@ -7,6 +7,7 @@ from prefect import flow, get_run_logger
 from abc_core.video.storage import join_uri
 from abc_core.workspace import Workspace, remove_stale_temps
 from catalog import Catalog
+from flows.outcome import check_done
 from tasks.fanout import fan_out, task_runner
 from tasks.reencode import reencode_episode
 
@@ -41,6 +42,7 @@ def reencode(dataset: str | None = None, image_size: int = 224, workers: int = 2
     failed = [r for r in results if r["status"] == "failed"]
     for r in failed:
         logger.warning("failed: %s", r["error"])
+    check_done("re-encode", len(results) - len(failed), len(failed), dataset)
     return {"encoded": len(results) - len(failed), "failed": len(failed),
             "steps": sum(r.get("num_steps", 0) for r in results)}
 

@@ -3,6 +3,7 @@ its episode, escaped, and nothing outside the workspace is renamed or deleted), 
 alone, with its reason and its file."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -114,6 +115,40 @@ def test_prepare_data_exit_codes_say_whether_everything_some_or_nothing_was_done
         (folder / "episode.json").write_text("{not json")
     nothing = runner.invoke(app, [*args[:-1], "raw3"])
     assert nothing.exit_code == EXIT_NOTHING_DONE and "raw3: no usable episode (2 failed" in nothing.output
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_each_stage_command_exits_by_what_it_could_do(workspace, tmp_path):
+    """ingest, reencode and index exit 0 (all done), 3 (some of their episodes failed) or 4 (none came through, or
+    none to take), and a stage that did nothing leaves its flow run failed."""
+    from typer.testing import CliRunner
+
+    from abc_cli.main import app
+    from abc_cli.output import EXIT_NOTHING_DONE, EXIT_SOME_FAILED
+    from flows.index import index
+    from flows.outcome import NothingDone
+
+    runner = CliRunner()
+    (tmp_path / "empty").mkdir()
+    empty = runner.invoke(app, ["ingest", str(tmp_path / "empty"), "--format", "recorder", "--dataset", "e"])
+    assert empty.exit_code == EXIT_NOTHING_DONE and "no recorder episodes found" in empty.output, empty.output
+    folders = synthetic.write_dataset(tmp_path / "raw", episodes=3, seconds=1.0, size=(64, 48), seed=6)
+    (folders[0] / "episode.json").write_text("{not json")
+    ingest = runner.invoke(app, ["ingest", str(tmp_path / "raw"), "--format", "recorder", "--dataset", "raw"])
+    assert ingest.exit_code == EXIT_SOME_FAILED and "failed episodes: 1" in ingest.output, ingest.output
+    again = runner.invoke(app, ["ingest", str(tmp_path / "raw"), "--format", "recorder", "--dataset", "raw"])
+    assert again.exit_code == EXIT_SOME_FAILED  # the broken one is tried again (and fails again); two are kept
+    (folders[1] / "top.mp4").write_bytes(b"")  # a camera file emptied after ingest
+    reencode = runner.invoke(app, ["reencode", "--dataset", "raw"])
+    assert reencode.exit_code == EXIT_SOME_FAILED and "failed episodes: 1" in reencode.output, reencode.output
+    encoded = [r for r in Catalog(workspace.catalog_path).episodes("raw") if r["status"] == "encoded"]
+    assert len(encoded) == 1
+    bin_file = Path(encoded[0]["cache_uri"]) / "states_actions.bin"
+    bin_file.write_bytes(bin_file.read_bytes()[:100])  # the only encoded episode's cache, cut short
+    nothing = runner.invoke(app, ["index", "--dataset", "raw"])
+    assert nothing.exit_code == EXIT_NOTHING_DONE and "all 1 episodes failed to index" in nothing.output
+    with pytest.raises(NothingDone, match="failed to index"):  # the flow itself fails (its rerun retries it)
+        index("raw")
 
 
 def test_stale_temporaries_are_removed_and_young_ones_kept(tmp_path):

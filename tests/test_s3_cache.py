@@ -111,12 +111,13 @@ def test_a_wrong_key_fails_each_upload_at_once_and_leaves_nothing_behind(s3, tmp
     monkeypatch.setenv("ABC_HOME", str(tmp_path / "ws"))
     monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "not-the-secret")
     from abc_core.video import storage
-    from flows.prepare_data import NothingPrepared, prepare_data
+    from flows.outcome import NothingDone
+    from flows.prepare_data import prepare_data
 
     waits = []
     monkeypatch.setattr(storage.time, "sleep", waits.append)  # a retry would wait first
     synthetic.write_dataset(tmp_path / "rec", episodes=2, seconds=1.0)
-    with pytest.raises(NothingPrepared, match="no usable episode"):
+    with pytest.raises(NothingDone, match="no usable episode"):
         prepare_data([str(tmp_path / "rec")], "recorder", "rec", cache=f"s3://{BUCKET}/prefix", val_fraction=0.0)
     rows = Catalog(tmp_path / "ws" / "catalog.duckdb").episodes("rec")
     assert [r["failed_stage"] for r in rows] == ["reencode", "reencode"]
