@@ -3,6 +3,12 @@ its episode, escaped, and nothing outside the workspace is renamed or deleted), 
 alone, with its reason and its file."""
 
 import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -183,3 +189,68 @@ def test_reencode_clears_what_a_killed_run_left_in_the_cache(workspace, tmp_path
     os.utime(left, (0, 0))
     prepare_data([str(tmp_path / "raw")], "recorder", "raw", val_fraction=0.0)
     assert not left.exists()
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def _gone(pid: int, within: float) -> bool:
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
+                return True  # exited, not yet reaped by its (dead) parent's reaper
+        except OSError:
+            return True
+        time.sleep(0.2)
+    return False
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_a_signal_ends_training_within_seconds_and_takes_the_temporary_server_with_it(workspace, tmp_path):
+    """SIGTERM to `abc train`'s process group (what Ctrl-C, systemd or `kill -- -PGID` send): the run reports
+    itself crashed to Prefect, the command exits within seconds and its temporary server is gone. SIGKILL to the
+    command alone: its server goes with it, no orphan."""
+    from flows.prepare_data import prepare_data
+
+    synthetic.write_dataset(tmp_path / "raw", episodes=2, seconds=1.0, size=(64, 48), seed=8)
+    prepare_data([str(tmp_path / "raw")], "recorder", "raw", val_fraction=0.0)
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env.update(ABC_HOME=str(workspace.root), PREFECT_HOME=str(tmp_path / "prefect"))
+    command = [str(Path(sys.executable).parent / "abc"), "train", "-d", "raw", "--steps", "100000", "--threads", "1",
+               "--eval-every", "100000", "--checkpoint-every", "100000"]
+
+    def start() -> tuple[subprocess.Popen, int]:
+        log = tmp_path / "train.log"
+        process = subprocess.Popen(command, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT,
+                                   start_new_session=True)
+        deadline = time.monotonic() + 240
+        while "train pretrain-" not in log.read_text(errors="replace"):  # training has started
+            assert process.poll() is None and time.monotonic() < deadline, log.read_text(errors="replace")[-3000:]
+            time.sleep(0.5)
+        servers = [p for p in _children(process.pid) if b"uvicorn" in Path(f"/proc/{p}/cmdline").read_bytes()]
+        assert len(servers) == 1
+        return process, servers[0]
+
+    process, server = start()
+    sent = time.monotonic()
+    os.killpg(process.pid, signal.SIGTERM)
+    process.wait(timeout=120)
+    assert time.monotonic() - sent < 20 and _gone(server, 10)
+    states = sqlite3.connect(tmp_path / "prefect" / "prefect.db").execute(
+        "SELECT state_type FROM flow_run WHERE name IS NOT NULL").fetchall()
+    assert ("CRASHED",) in states and ("RUNNING",) not in states
+
+    process, server = start()
+    process.kill()
+    process.wait(timeout=30)
+    assert _gone(server, 15)
