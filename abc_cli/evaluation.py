@@ -85,6 +85,8 @@ def score(trial_id: str, item: list[str] = typer.Option([], "--item", "-i", help
         name, sep, value = entry.rpartition("=")
         if not sep or not value.strip().lstrip("-").isdigit():
             fail(f"--item {entry!r}: expected ITEM=POINTS")
+        if name.strip() in points:
+            fail(f"--item {entry!r}: item {name.strip()!r} is given twice; give each item once")
         points[name.strip()] = int(value)
     try:
         result = _catalog().score_real_trial(trial_id, points, operator, duration)

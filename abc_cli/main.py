@@ -106,6 +106,8 @@ def _run_stage(flow, *args) -> None:
         result = flow(*args)
     except NothingDone as e:
         fail(str(e), EXIT_NOTHING_DONE)
+    except ValueError as e:  # the source or an argument is not what the stage takes: nothing was recorded
+        fail(str(e))
     console.print(result)
     if result["failed"]:
         fail(f"failed episodes: {result['failed']} (`abc status` lists them with their reasons); the others are "
@@ -160,6 +162,8 @@ def prepare_data(paths: list[Path], format: Format = FORMAT_OPT, dataset: str | 
     except NothingDone as e:
         status()
         fail(str(e), EXIT_NOTHING_DONE)
+    except ValueError as e:
+        fail(str(e))
     status()
     if result["summary"]["failures"]:
         fail(f"failed episodes: {result['summary']['failures']} (listed above with their reasons); the others are "

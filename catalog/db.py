@@ -4,6 +4,7 @@ closes, retrying while another process holds the lock; reads open read-only."""
 from __future__ import annotations
 
 import json
+import math
 import random
 import re
 import threading
@@ -491,6 +492,9 @@ class Catalog:
             status, config, _ = found
             if status != "queued":
                 raise ScoreRejected(f"trial {trial_id} is already {status}; a trial is scored once")
+            if duration_s is not None and not 0 <= duration_s < math.inf:
+                raise ScoreRejected(f"trial {trial_id}: duration {duration_s} s: expected a finite number of "
+                                    "seconds, at least 0")
             items = json.loads(config)["items"]
             unknown = sorted(set(points) - set(items))
             missing = sorted(set(items) - set(points))

@@ -34,11 +34,11 @@ def ingest(path: str, format: str = "auto", dataset: str | None = None, task: st
     get_format(format)  # an unknown name fails here, before anything is recorded
     dataset = check_id("dataset", dataset or dataset_name(root))  # refused before anything is recorded
     options = options or {}
-    catalog = Catalog(Workspace.from_env().create().catalog_path)
-    catalog.ensure_dataset(dataset, format, source_uri(root), options, val_fraction)
-    uris = discover_episodes(str(root), format, options)
+    uris = discover_episodes(str(root), format, options)  # a root that is not of its format fails here, first
     if not uris:
         raise NothingDone(f"{root}: no {format} episodes found", dataset)
+    catalog = Catalog(Workspace.from_env().create().catalog_path)
+    catalog.ensure_dataset(dataset, format, source_uri(root), options, val_fraction)
     done = {r["source_uri"] for r in catalog.episodes(dataset) if r["status"] != "failed"}
     todo = [u for u in uris if u not in done]
     logger.info("%s: %d %s episodes found, %d already ingested", dataset, len(uris), format, len(uris) - len(todo))

@@ -25,8 +25,17 @@ def reencode(dataset: str | None = None, image_size: int = 224, workers: int = 2
     ws = Workspace.from_env().create()
     catalog = Catalog(ws.catalog_path)
     todo = _todo(catalog, dataset)
-    for name in {r["dataset"] for r in todo} | ({dataset} if dataset else set()):
-        root = join_uri(cache, name) if cache else catalog.dataset(name)["cache_uri"] or str(ws.dataset_cache(name))
+    names = sorted({r["dataset"] for r in todo} | ({dataset} if dataset else set()))
+    roots = {n: join_uri(cache, n) if cache else catalog.dataset(n)["cache_uri"] or str(ws.dataset_cache(n))
+             for n in names}
+    for name in names:  # refused before anything moves: a dataset's episodes and norm stats stay in one cache
+        placed, encoded = catalog.dataset(name)["cache_uri"], catalog.episodes(name, ["encoded", "indexed"])
+        if placed and placed != roots[name] and encoded:
+            raise ValueError(f"dataset {name}: its cache is {placed}, with {len(encoded)} episodes encoded there; "
+                             f"--cache {cache} would split it. Leave --cache out, or re-encode the source as "
+                             "another dataset")
+    for name in names:
+        root = roots[name]
         catalog.set_cache_uri(name, root)
         local = ws.dataset_cache(name)  # S3 caches encode here first, too
         for stale in remove_stale_temps([local, *(p for p in local.glob("*") if p.is_dir())]):

@@ -138,6 +138,10 @@ def test_each_stage_command_exits_by_what_it_could_do(workspace, tmp_path):
     (tmp_path / "empty").mkdir()
     empty = runner.invoke(app, ["ingest", str(tmp_path / "empty"), "--format", "recorder", "--dataset", "e"])
     assert empty.exit_code == EXIT_NOTHING_DONE and "no recorder episodes found" in empty.output, empty.output
+    (tmp_path / "not-lerobot" / "data").mkdir(parents=True)
+    refused = runner.invoke(app, ["ingest", str(tmp_path / "not-lerobot"), "--format", "lerobot", "--dataset", "l"])
+    assert refused.exit_code == 2 and "missing meta/info.json" in refused.output
+    assert Catalog(workspace.catalog_path).datasets() == []  # nothing recorded for either
     folders = synthetic.write_dataset(tmp_path / "raw", episodes=3, seconds=1.0, size=(64, 48), seed=6)
     (folders[0] / "episode.json").write_text("{not json")
     ingest = runner.invoke(app, ["ingest", str(tmp_path / "raw"), "--format", "recorder", "--dataset", "raw"])

@@ -43,6 +43,9 @@ def test_real_eval_queue_next_score_and_refusals(workspace):
         (score(trial, "-i", "bottle0 in bin=1"), "missing items ['bottle1 in bin']"),
         (score(trial, "-i", "bottle0 in bin=1", "-i", "bottle1 in bin=1", "-i", "cup=1"), "unknown items ['cup']"),
         (score(trial, "-i", "bottle0 in bin"), "expected ITEM=POINTS"),
+        (score(trial, "-i", "bottle0 in bin=1", "-i", "bottle0 in bin=0", "-i", "bottle1 in bin=0"), "given twice"),
+        *((score(trial, "-i", "bottle0 in bin=1", "-i", "bottle1 in bin=0", "--duration", d), "finite number")
+          for d in ("-5", "nan", "inf")),
     ]
     for result, reason in refused:
         assert result.exit_code == 2 and reason in result.output, result.output

@@ -101,6 +101,9 @@ def test_reencode_to_s3_then_index_and_train_from_it(s3, tmp_path, monkeypatch, 
     assert all(r["cache_uri"].startswith(f"s3://{BUCKET}/prefix/rec/train/episode_") for r in rows)
     assert not list((tmp_path / "ws" / "cache" / "rec" / "train").glob("episode_*"))  # nothing left locally
     assert catalog.dataset("rec")["norm_stats_uri"] == f"s3://{BUCKET}/prefix/rec/norm_stats.json"
+    with pytest.raises(ValueError, match="would split it"):  # its episodes stay where its norm stats are
+        prepare_data([str(tmp_path / "rec")], "recorder", "rec", cache=f"s3://{BUCKET}/elsewhere")
+    assert catalog.dataset("rec")["cache_uri"] == f"s3://{BUCKET}/prefix/rec"
     norm = NormStats.load(tmp_path / "ws" / "cache" / "rec" / "norm_stats.json")
     assert b"norm_stats" in read_bytes(f"s3://{BUCKET}/prefix/rec/norm_stats.json")
     ds = ChunkDataset([EpisodeRef(**r) for r in catalog.select_episodes(datasets=["rec"])], norm)
