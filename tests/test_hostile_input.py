@@ -78,7 +78,8 @@ def test_an_episode_id_that_walks_out_of_the_workspace_fails_and_touches_nothing
 def test_each_broken_episode_json_fails_its_own_episode_with_the_reason_and_the_rest_go_on(workspace, tmp_path):
     from flows.prepare_data import prepare_data
 
-    folders = synthetic.write_dataset(tmp_path / "raw", episodes=5, seconds=1.0, size=(64, 48), seed=4)
+    folders = synthetic.write_dataset(tmp_path / "raw", episodes=6, seconds=1.0, size=(64, 48), seed=4)
+    (folders[5] / "top.mp4").rename(tmp_path / "elsewhere.mp4")  # a camera file named by a path out of its folder
     ids = [json.loads((f / "episode.json").read_text())["episode_id"] for f in folders]
 
     def edit(folder, change):
@@ -89,6 +90,8 @@ def test_each_broken_episode_json_fails_its_own_episode_with_the_reason_and_the_
     edit(folders[1], lambda m: m.pop("task"))
     edit(folders[2], lambda m: m.update(collected_at="yesterday"))
     edit(folders[3], lambda m: m.update(subtasks=[{"start_step": "x", "end_step": 5, "label": "grasp"}]))
+    outside = tmp_path / "elsewhere.mp4"
+    edit(folders[5], lambda m: m.update(cameras={**{r: f"{r}.mp4" for r in ("left", "right")}, "top": str(outside)}))
     camera = next(folders[4].glob("*.mp4"))
     camera.write_bytes(b"not an mp4 at all")
 
@@ -100,6 +103,7 @@ def test_each_broken_episode_json_fails_its_own_episode_with_the_reason_and_the_
     assert "no 'task'" in reasons[ids[1]] and "yesterday" in reasons[ids[2]] and "'x'" in reasons[ids[3]]
     assert all(f"episode_{i}" in reasons[i] and str(folders[k + 1]) in reasons[i] for k, i in enumerate(ids[1:]))
     assert "cannot decode a camera video" in reasons[ids[4]] and camera.name in reasons[ids[4]]
+    assert ascii(str(tmp_path / "elsewhere.mp4")) in reasons[ids[5]] and "expected a file name" in reasons[ids[5]]
 
 
 @pytest.mark.usefixtures("prefect_harness")

@@ -100,6 +100,9 @@ def _episode(folder: Path, meta: dict, name: str, uri: str) -> Episode:
     for role in layout.CAMERA_ROLES:
         if role not in cameras:
             continue
+        if not isinstance(cameras[role], str) or Path(cameras[role]).name != cameras[role]:
+            raise EpisodeError(name, f"camera {role}: file {ascii(cameras[role])}, expected a file name in the "
+                                     "episode folder", meta_path)
         video = folder / cameras[role]
         if not video.is_file():
             raise EpisodeError(name, f"missing video file {cameras[role]} for camera {role}", video)
