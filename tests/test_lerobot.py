@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import numpy as np
@@ -248,3 +249,21 @@ def test_fps_other_than_30_is_refused(tmp_path):
     root = write_lerobot_v21(tmp_path / "fps50", make_episodes()[:1], fps=50)
     with pytest.raises(EpisodeError, match="dataset fps is 50; our clock is 30 Hz"):
         lerobot.read(source_uri(root, episode_index=0))
+
+
+@pytest.mark.parametrize("template, value, reason", [
+    ("data_path", "../../outside/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "outside the dataset root"),
+    ("data_path", "/tmp/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "outside the dataset root"),
+    ("data_path", "data/{chunk_index.__class__}/file-{file_index:03d}.parquet", "uses {chunk_index.__class__}"),
+    ("video_path", "videos/{video_key}/{secret}.mp4", "uses {secret}"),
+    ("video_path", 7, "expected a path template"),
+])
+def test_info_json_paths_stay_inside_the_dataset(v3_root, tmp_path, template, value, reason):
+    """data_path and video_path come from the dataset: a template that leads out of its root, or that looks up
+    anything but its own fields, fails the episode and reads nothing."""
+    root = copy_dataset(v3_root, tmp_path / "v3")
+    info = json.loads((root / "meta/info.json").read_text())
+    (root / "meta/info.json").write_text(json.dumps({**info, template: value}))
+    with pytest.raises(EpisodeError, match=re.escape(reason)) as e:
+        lerobot.read(source_uri(root, episode_index=0))
+    assert e.value.episode == "episode_000000" and "meta/info.json" in str(e.value)

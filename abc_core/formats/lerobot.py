@@ -22,6 +22,7 @@ What is read, field by field (LeRobot's documented layout; nothing else in the d
 from __future__ import annotations
 
 import json
+import string
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -216,14 +217,28 @@ class _Dataset:
 
     # --- files ------------------------------------------------------------------------------------------
 
+    def file(self, template: str, **fields: object) -> Path:
+        """The file info.json's `template` (data_path, video_path) names for `fields`. The template may use only
+        those fields, by name and format spec (no attribute or index lookups), and the path must stay inside the
+        dataset root as written (no absolute path, no `..`); symbolic links inside it are followed."""
+        text = self.info[template]
+        info = self.root / INFO_PATH
+        if not isinstance(text, str):
+            raise _Bad(f"{INFO_PATH}: {template} {ascii(text)}, expected a path template", info)
+        for _, name, _, _ in string.Formatter().parse(text):
+            if name is not None and name not in fields:
+                raise _Bad(f"{INFO_PATH}: {template} {ascii(text)} uses {{{name}}}; expected only "
+                           f"{', '.join('{' + f + '}' for f in fields)}", info)
+        rel = Path(text.format(**fields))
+        if rel.is_absolute() or ".." in rel.parts:
+            raise _Bad(f"{INFO_PATH}: {template} {ascii(text)} names {ascii(str(rel))}, outside the dataset root",
+                       info)
+        return self.root / rel
+
     def data_file(self, index: int, meta: dict) -> Path:
         if self.v3:
-            rel = self.info["data_path"].format(chunk_index=meta["data/chunk_index"],
-                                                file_index=meta["data/file_index"])
-        else:
-            rel = self.info["data_path"].format(episode_chunk=index // int(self.info["chunks_size"]),
-                                                episode_index=index)
-        return self.root / rel
+            return self.file("data_path", chunk_index=meta["data/chunk_index"], file_index=meta["data/file_index"])
+        return self.file("data_path", episode_chunk=index // int(self.info["chunks_size"]), episode_index=index)
 
     def video(self, index: int, meta: dict, key: str) -> tuple[Path, float | None, float | None]:
         """The MP4 holding `key` for this episode and, for v3.0, the [from, to) window in it (seconds)."""
@@ -236,13 +251,11 @@ class _Dataset:
             if missing:
                 raise _Bad(f"episode metadata has no {[prefix + c for c in missing]}",
                            self.root / EPISODES_DIR)
-            rel = self.info["video_path"].format(video_key=key, chunk_index=meta[prefix + "chunk_index"],
-                                                 file_index=meta[prefix + "file_index"])
-            start, end = float(meta[prefix + "from_timestamp"]), float(meta[prefix + "to_timestamp"])
-            return self.root / rel, start, end
-        rel = self.info["video_path"].format(episode_chunk=index // int(self.info["chunks_size"]),
-                                             video_key=key, episode_index=index)
-        return self.root / rel, None, None
+            path = self.file("video_path", video_key=key, chunk_index=meta[prefix + "chunk_index"],
+                             file_index=meta[prefix + "file_index"])
+            return path, float(meta[prefix + "from_timestamp"]), float(meta[prefix + "to_timestamp"])
+        return self.file("video_path", episode_chunk=index // int(self.info["chunks_size"]), video_key=key,
+                         episode_index=index), None, None
 
 
 def _require(row: dict, keys: tuple[str, ...], path: Path) -> dict:
