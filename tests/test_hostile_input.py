@@ -262,3 +262,20 @@ def test_a_signal_ends_training_within_seconds_and_takes_the_temporary_server_wi
     process.kill()
     process.wait(timeout=30)
     assert _gone(server, 15)
+
+
+@pytest.mark.parametrize("uuid", ["../../victim", "a\x00b", "а" + "bc",  # a Cyrillic 'а' that looks Latin
+                                  "x" * 129, "\x1b[2Jwiped"])
+def test_an_abc_mcap_session_uuid_outside_the_rule_fails_its_episode_escaped(tmp_path, uuid):
+    from abc_mcap_builder import McapEpisode, write_episode
+
+    from abc_core.episode import EpisodeError
+    from abc_core.formats import abc_mcap
+    from abc_core.formats.source import source_uri
+
+    path = write_episode(tmp_path, McapEpisode(episode_id="fine-0001", metadata={"session-uuid": uuid}))
+    with pytest.raises(EpisodeError) as failed:
+        abc_mcap.read(source_uri(path))
+    message = str(failed.value)
+    assert ascii(uuid) in message and "expected a letter or digit" in message and str(path) in message
+    assert message.isascii() and "\x00" not in message and "\x1b" not in message
