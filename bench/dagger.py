@@ -49,6 +49,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=400, help="training steps of the round")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--workers", type=int, default=2, help="sim processes for rollouts and evaluation")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads of the round's training (default: the cores this process may use)")
     args = parser.parse_args()
     console = Console(width=200)
     load_start = machine_load()
@@ -62,7 +65,8 @@ def main() -> None:
     catalog = Catalog(Workspace.from_env().catalog_path)
     start = args.checkpoint or starting_checkpoint(catalog, spec, args.trials)
     row = dagger_round(start, spec, episodes=args.episodes, eval_trials=args.trials, eval_seconds=args.seconds,
-                       train=DaggerConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=20))
+                       workers=args.workers, train=DaggerConfig(steps=args.steps, batch_size=args.batch_size,
+                                                                lr=args.lr, warmup_steps=20, threads=args.threads))
     before = trial_results(catalog, start, spec, EVAL_SEED, args.trials)
     after = trial_results(catalog, row["new_checkpoint"], spec, EVAL_SEED, args.trials)
     b, a = (np.array([float(s) for _, s in r]) for r in (before, after))

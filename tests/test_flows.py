@@ -12,6 +12,7 @@ from test_lerobot import make_episodes
 from abc_core.formats import synthetic
 from abc_core.video.cache import CacheEpisode
 from catalog import Catalog
+from flows.outcome import NothingDone
 
 pytestmark = pytest.mark.usefixtures("prefect_harness")
 
@@ -65,12 +66,25 @@ def test_index_rejects_a_cache_file_with_b_frames(workspace, tmp_path):
     encode_default(video, victim["num_steps"])  # GOP 250 with B-frames, as default tools write
     with Catalog(workspace.catalog_path).writer() as con:
         con.execute("UPDATE episodes SET status = 'encoded' WHERE episode_id = ?", [victim["episode_id"]])
-    result = index("rec")
-    assert result["failed"] == 1 and result["indexed"] == 0
+    with pytest.raises(NothingDone, match="all 1 episodes failed to index"):  # the one it had to index failed
+        index("rec")
     after = episodes_by_status(workspace)[victim["episode_id"]]
     assert after["status"] == "failed" and after["failed_stage"] == "index"
     assert "no B-frames" in after["error"] or "keyframe" in after["error"]
     assert str(video) in after["error"]
+
+
+def test_a_cache_file_swapped_after_indexing_is_named_as_changed_when_read(workspace, tmp_path):
+    from abc_core.video.reader import FrameReader
+    from flows.prepare_data import prepare_data
+
+    synthetic.write_dataset(tmp_path / "rec", episodes=1, seconds=3.0)
+    prepare_data([str(tmp_path / "rec")], "recorder", "rec", val_fraction=0.0)
+    episode = next(iter(episodes_by_status(workspace).values()))
+    FrameReader(episode["cache_uri"]).frames([episode["num_steps"] - 1])  # reads as indexed
+    encode_default(Path(CacheEpisode(episode["cache_uri"]).video_uri), episode["num_steps"])
+    with pytest.raises(ValueError, match="no longer has the layout it was indexed with .* re-encode the episode"):
+        FrameReader(episode["cache_uri"]).frames([episode["num_steps"] - 1])
 
 
 def test_lerobot_dataset_with_a_missing_video_file(workspace, tmp_path):

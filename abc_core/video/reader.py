@@ -14,7 +14,8 @@ import av
 import numpy as np
 
 from abc_core import layout
-from abc_core.video.cache import METADATA, VIDEO
+from abc_core.episode import EpisodeError
+from abc_core.video.cache import METADATA, VIDEO, verify_cache_video
 from abc_core.video.frame_index import FrameIndex, sample_positions
 from abc_core.video.mp4_samples import read_sample_table
 from abc_core.video.storage import join_uri, open_source, read_bytes
@@ -35,6 +36,7 @@ class FrameReader:
             raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
         self.backend = backend
         self.uri = str(episode_uri)
+        self._client = client
         self.metadata = json.loads(read_bytes(join_uri(self.uri, METADATA), client=client))
         self.num_frames = int(self.metadata["num_steps"])
         self.index = FrameIndex(self.num_frames)
@@ -92,7 +94,16 @@ class FrameReader:
                     out[k] = frame.to_ndarray(format="rgb24")
                 if k >= last:
                     return
-        raise ValueError(f"{self.uri}: video ended before frame {last}")
+        self._no_frame(last)
+
+    def _no_frame(self, k: int):
+        """Frame k is not where the index says: say why, which is most often a file changed after indexing."""
+        try:
+            verify_cache_video(join_uri(self.uri, VIDEO), self.num_frames, Path(self.uri).name, client=self._client)
+        except EpisodeError as e:
+            raise ValueError(f"{self.uri}: cannot read frame {k}: {VIDEO} no longer has the layout it was indexed "
+                             f"with ({e.reason}); it changed after indexing: re-encode the episode") from e
+        raise ValueError(f"{self.uri}: video ended before frame {k}")
 
     def _decode_gop_torchcodec(self, key: int, targets: list[int], out: dict[int, np.ndarray]) -> None:
         self._prefetch(key, targets[-1])
