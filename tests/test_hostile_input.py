@@ -26,7 +26,7 @@ def test_ids_within_the_rule(value):
 
 
 @pytest.mark.parametrize("value", ["", ".", "..", "../x", "a/b", "a\\b", ".hidden", "-rf", "_x", "a b", "a\nb",
-                                   "x\x1b[31m", "é", "A" * 129, 42, None])
+                                   "x\x1b[31m", "a\x00b", "é", "A" * 129, 42, None])
 def test_ids_outside_the_rule_are_refused_and_shown_escaped(value):
     with pytest.raises(IdentifierError) as refused:
         check_id("dataset", value)
@@ -279,3 +279,42 @@ def test_an_abc_mcap_session_uuid_outside_the_rule_fails_its_episode_escaped(tmp
     message = str(failed.value)
     assert ascii(uuid) in message and "expected a letter or digit" in message and str(path) in message
     assert message.isascii() and "\x00" not in message and "\x1b" not in message
+
+
+@pytest.mark.parametrize("version", ["v3.0", "v2.1"])
+def test_lerobot_zero_length_video_and_a_huge_length_claim_fail_their_episodes(tmp_path, version):
+    from lerobot_builder import write_lerobot_v3, write_lerobot_v21
+    from test_lerobot import make_episodes
+
+    from abc_core.episode import EpisodeError
+    from abc_core.formats import lerobot
+    from abc_core.formats.source import source_uri
+
+    root = tmp_path / "lr"
+    (write_lerobot_v3 if version == "v3.0" else write_lerobot_v21)(root, make_episodes())
+    if version == "v2.1":  # episode 0 claims 10^12 frames
+        lines = (root / "meta/episodes.jsonl").read_text().splitlines()
+        lines[0] = json.dumps({**json.loads(lines[0]), "length": 10**12})
+        (root / "meta/episodes.jsonl").write_text("\n".join(lines) + "\n")
+        with pytest.raises(EpisodeError, match="its metadata says length 1000000000000"):
+            lerobot.read(source_uri(root, episode_index=0))
+    video = sorted(root.glob("videos/**/*.mp4"))[-1]
+    video.write_bytes(b"")
+    failed = []
+    for index in range(1 if version == "v2.1" else 0, 3):
+        try:
+            lerobot.read(source_uri(root, episode_index=index))
+        except EpisodeError as e:
+            failed.append((index, e))
+    assert failed and all("cannot read video" in str(e) and str(video) in str(e) for _, e in failed)
+
+
+def test_a_zero_length_recorder_camera_fails_its_episode(tmp_path):
+    from abc_core.episode import EpisodeError
+    from abc_core.formats import recorder
+    from abc_core.formats.source import source_uri
+
+    folder = synthetic.write_dataset(tmp_path / "raw", episodes=1, seconds=1.0, size=(64, 48), seed=1)[0]
+    (folder / "top.mp4").write_bytes(b"")
+    with pytest.raises(EpisodeError, match="cannot decode a camera video.*top.mp4"):
+        recorder.read(source_uri(folder))
