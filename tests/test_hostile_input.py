@@ -318,3 +318,15 @@ def test_a_zero_length_recorder_camera_fails_its_episode(tmp_path):
     (folder / "top.mp4").write_bytes(b"")
     with pytest.raises(EpisodeError, match="cannot decode a camera video.*top.mp4"):
         recorder.read(source_uri(folder))
+
+
+def test_a_recorder_file_that_is_a_fifo_fails_its_episode_instead_of_blocking(tmp_path):
+    from abc_core.episode import EpisodeError
+    from abc_core.formats import recorder
+    from abc_core.formats.source import source_uri
+
+    folder = synthetic.write_dataset(tmp_path / "raw", episodes=1, seconds=1.0, size=(64, 48), seed=1)[0]
+    (folder / "states.npy").unlink()
+    os.mkfifo(folder / "states.npy")  # opening it for reading would wait for a writer forever
+    with pytest.raises(EpisodeError, match="states.npy is not a regular file"):
+        recorder.read(source_uri(folder))

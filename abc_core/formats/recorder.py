@@ -89,6 +89,8 @@ def _episode(folder: Path, meta: dict, name: str, uri: str) -> Episode:
         raise EpisodeError(name, f"fps {meta['fps']}, expected {layout.FPS}", meta_path)
 
     def load(file: str) -> np.ndarray:
+        if (folder / file).exists() and not (folder / file).is_file():  # a FIFO or a device would block or never end
+            raise EpisodeError(name, f"{file} is not a regular file", folder / file)
         try:
             return np.load(folder / file).astype(np.float64)
         except (FileNotFoundError, ValueError) as e:
