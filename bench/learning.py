@@ -11,12 +11,15 @@ core) and scores it at the full budget on the same seeds: it tells a vision fail
 Printed: mean progress and strict success with its 95 % interval (Wilson) per policy, the share of the expert's
 progress, the losses at each checkpoint, the time each stage took and the machine's load; `--plot` gets strict
 success against CPU-minutes as a PNG. `--fit-trials N` scores the last checkpoint on N demonstration seeds too
-(what it fits, beside what it generalizes to). `--home DIR` keeps the workspace: a rerun resumes.
+(what it fits, beside what it generalizes to). `--home DIR` keeps the workspace: a rerun resumes. For an
+ablation, `--train JSON` and `--policy JSON` change settings of the recipe and fields of the preset, and
+`--run-name NAME` trains it as another run of the same workspace, on the same data.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing
 import tempfile
 import time
@@ -138,6 +141,12 @@ def main() -> None:
                         help="the last checkpoint on this many demonstration seeds too")
     parser.add_argument("--backbone", default=None, help="vit or resnet (default: the tiny preset's)")
     parser.add_argument("--privileged", action="store_true", help="train and score the privileged-state ablation")
+    parser.add_argument("--train", type=json.loads, default={}, metavar="JSON",
+                        help='training settings other than the recipe\'s, e.g. \'{"lr": 1e-3}\'')
+    parser.add_argument("--policy", type=json.loads, default={}, metavar="JSON",
+                        help='PolicyConfig fields other than the preset\'s, e.g. \'{"flow_draws": 1}\'')
+    parser.add_argument("--run-name", default=None, help="the training run (default: learning-BOTTLES); another "
+                        "name trains another run in the same workspace, on the same data")
     parser.add_argument("--plot", type=Path, default=Path("bench-learning.png"), help="success-vs-CPU plot")
     parser.add_argument("--home", type=Path, default=None, help="keep the workspace here (default: temporary)")
     args = parser.parse_args()
@@ -181,9 +190,10 @@ def main() -> None:
             workers = pool(1)
             ablation = workers.submit(privileged.train, episodes, norm, TASK, options, budget_s, (1.0,),
                                       home / "privileged")
-        run = pretrain(datasets=[dataset], run_name=f"learning-{args.bottles}", backbone=args.backbone,
-                       train=TrainConfig(steps=10 ** 7, cpu_budget_s=budget_s, eval_every=250, checkpoint_every=250,
-                                         keep_best=10 ** 4, threads=1 if args.privileged else None))
+        run = pretrain(datasets=[dataset], run_name=args.run_name or f"learning-{args.bottles}",
+                       backbone=args.backbone, policy=args.policy, train=TrainConfig(**{
+                           "steps": 10 ** 7, "cpu_budget_s": budget_s, "eval_every": 250, "checkpoint_every": 250,
+                           "keep_best": 10 ** 4, "threads": 1 if args.privileged else None, **args.train}))
         saved = ablation.result() if ablation else []
         if ablation:
             workers.shutdown()

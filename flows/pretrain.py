@@ -15,11 +15,11 @@ from tasks.train import run_id_for, run_training, select_training_data
 def pretrain(datasets: list[str] | None = None, where: str | None = None, mixture: dict[str, float] | None = None,
              preset: str = "tiny", backbone: str | None = None, conditioning: str = "xattn", max_prefix: int = 7,
              vision_weights: str | None = None, text_weights: str | None = None, nproc: int = 1,
-             run_name: str | None = None, train: TrainConfig = TrainConfig()) -> dict:
+             run_name: str | None = None, train: TrainConfig = TrainConfig(), policy: dict | None = None) -> dict:
     """`backbone`: vit or resnet (none: the preset's); `train`: the training settings (a partial dict is filled from
-    the pretraining recipe)."""
+    the pretraining recipe); `policy`: other fields of the preset's PolicyConfig, e.g. {"time_alpha": 1.5}."""
     policy = model_preset(preset, backbone, conditioning=conditioning, max_prefix=max_prefix,
-                          vision_weights=vision_weights, text_weights=text_weights)
+                          vision_weights=vision_weights, text_weights=text_weights, **(policy or {}))
     selection = {"where": where, "datasets": datasets}
     run_id = run_name or run_id_for("pretrain", preset, conditioning, {
         "selection": selection, "mixture": mixture, "policy": policy.to_json(), "train": train.__dict__})
