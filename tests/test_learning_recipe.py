@@ -17,7 +17,7 @@ from abc_core.data.dataset import ChunkDataset, DataConfig
 from abc_core.data.norm import STD_FLOOR, NormStats, Stats
 from abc_core.models.policy import build_policy
 from abc_core.train import TrainConfig, train
-from abc_core.train.loop import param_groups, training_threads
+from abc_core.train.loop import augmentation, param_groups, training_threads
 
 CORES = len(os.sched_getaffinity(0))
 
@@ -80,6 +80,20 @@ def test_augmentation_changes_from_epoch_to_epoch_and_repeats_within_one(cache):
     assert torch.equal(first["images"], again["images"])
     assert not torch.equal(first["images"], later["images"])
     assert torch.equal(first["actions"], later["actions"])  # only the images are augmented
+
+
+def test_the_top_views_rotation_and_crop_are_an_option(cache):  # noqa: F811
+    """augment_geometry off: the views keep their geometry (only colour is jittered); on: the top view moves."""
+    refs, norm = cache
+    colourless = {"brightness": 0.0, "contrast": 0.0, "saturation": 0.0}
+    plain = ChunkDataset(refs, NormStats.load(norm), DataConfig(image_size=32))[7]["images"]
+    for geometry in (False, True):
+        aug = replace(augmentation(TrainConfig(augment_geometry=geometry)), **colourless)
+        images = ChunkDataset(refs, NormStats.load(norm), DataConfig(image_size=32, augment=aug, seed=5))[7]["images"]
+        assert torch.equal(images[1:], plain[1:])  # the wrist views are never moved
+        assert torch.equal(images[0], plain[0]) != geometry
+    assert augmentation(TrainConfig(augment=False)) is None
+    assert TrainConfig().for_preset("xL").augment_geometry  # ABC's recipe keeps them
 
 
 def test_a_dimension_that_never_moves_is_normalized_at_the_floor_and_flagged():

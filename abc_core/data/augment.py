@@ -43,7 +43,7 @@ def jitter_colour(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfi
 def augment_views(views: dict[str, np.ndarray], rng: np.random.Generator, cfg: AugmentConfig) -> dict[str, np.ndarray]:
     out = {}
     for role, image in views.items():
-        if role == "top":
+        if role == "top" and (cfg.max_rotation_deg or cfg.min_crop < 1):
             image = rotate_and_crop(image, rng, cfg)
         out[role] = jitter_colour(image, rng, cfg)
     return out

@@ -10,8 +10,9 @@ SCHEDULES = ("constant", "cosine", "linear")
 #: what a setting left at none becomes, by model preset: the tiny preset's recipe for a CPU (README: learning)
 #: and, for the paper's sizes, ABC's
 PRESET_RECIPES = {
-    "tiny": {"lr": 3e-4, "warmup_steps": 100, "schedule": "cosine", "freeze_text": True},
-    "paper": {"lr": 1e-4, "warmup_steps": 1000, "schedule": "constant", "freeze_text": False},
+    "tiny": {"lr": 3e-4, "warmup_steps": 100, "schedule": "cosine", "freeze_text": True, "augment_geometry": True},
+    "paper": {"lr": 1e-4, "warmup_steps": 1000, "schedule": "constant", "freeze_text": False,
+              "augment_geometry": True},
 }
 
 
@@ -64,7 +65,10 @@ class TrainConfig:
                                           "the frames of every sample")
     threads: int | None = setting(None, "torch threads per rank; none: the rank's share of the cores, less one "
                                         "per loader worker (each decodes on a core of its own)")
-    augment: bool = setting(True, "ABC's image augmentations")
+    augment: bool = setting(True, "ABC's image augmentations: colour jitter on every view, and the top view's "
+                                  "rotation and crop where augment_geometry says")
+    augment_geometry: bool | None = setting(None, "rotate and crop the top view (ABC's, for real cameras that are "
+                                                  "never placed twice alike)" + by_preset("augment_geometry"))
     seed: int = setting(0, "seed of the data order and every random draw")
     device: str = setting("auto", "auto (CUDA when available), cpu, cuda, cuda:N")
 

@@ -169,6 +169,14 @@ def param_groups(policy: ABCPolicy, cfg: TrainConfig) -> list[dict]:
             for (vision, decay), ps in groups.items()]
 
 
+def augmentation(cfg: TrainConfig) -> AugmentConfig | None:
+    """The training images' augmentation: ABC's, without the top view's rotation and crop unless
+    `augment_geometry`."""
+    if not cfg.augment:
+        return None
+    return AugmentConfig() if cfg.augment_geometry else AugmentConfig(max_rotation_deg=0.0, min_crop=1.0)
+
+
 def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
@@ -334,7 +342,7 @@ class Trainer:
                    "near_constant_actions": idle}
         size = self.policy.config.vision.image_size
         train_set, sizes, weights = datasets(job.train_episodes, norm, DataConfig(
-            image_size=size, augment=AugmentConfig() if cfg.augment else None, seed=cfg.seed,
+            image_size=size, augment=augmentation(cfg), seed=cfg.seed,
             frame_memory_gb=cfg.frame_memory_gb), job.mixture)
         val_set = ChunkDataset(job.val_episodes or job.train_episodes[:1], norm, DataConfig(
             image_size=size, frame_memory_gb=cfg.frame_memory_gb))
