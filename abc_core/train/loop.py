@@ -269,7 +269,7 @@ class Trainer:
             parent = load_checkpoint(job.init_from)
             policy = parent.policy  # the parent's architecture and weights; this job's training knobs
             policy.config = replace(parent.policy.config, **{k: getattr(job.policy, k) for k in (
-                "max_prefix", "prefix_noise", "time_alpha", "p_operator", "p_subtask", "p_drop_proprio")})
+                "max_prefix", "prefix_noise", "time_alpha", "flow_draws", "p_operator", "p_subtask", "p_drop_proprio")})
         else:
             policy = build_policy(job.policy)
         self.policy = policy.to(self.device)
