@@ -410,3 +410,19 @@ def test_a_frozen_prompt_encoder_runs_once_per_prompt_and_its_projection_still_l
     policy.loss(data, policy.draw(8, torch.Generator().manual_seed(0)))
     policy.loss(data, policy.draw(8, torch.Generator().manual_seed(0)))
     assert len(calls) == 2
+
+
+@pytest.mark.parametrize("conditioning, vector_sees_images, memory", [
+    ("xattn", False, True), ("adaln", True, False), ("both", True, True)])
+def test_where_the_images_reach_the_head(conditioning, vector_sees_images, memory):
+    """The AdaLN conditioning vector depends on the images with adaln and both; the cross-attention memory exists
+    with xattn and both."""
+    policy = micro_policy(conditioning=conditioning).eval()
+    one, other = batch(b=2), batch(b=2)
+    other["images"] = 255 - one["images"]
+    with torch.no_grad():
+        a = policy.encode(one["images"], one["state"], one["prompt"])
+        b = policy.encode(other["images"], one["state"], one["prompt"])
+    assert (not torch.allclose(a.vector, b.vector)) == vector_sees_images
+    assert (a.memory is not None) == memory
+    assert policy.head.blocks[0].cross == memory

@@ -20,14 +20,16 @@ from abc_core.models.resnet import RESNET_PRESETS, ResNet, ResNetConfig
 from abc_core.models.text import BuiltinText
 from abc_core.models.vit import VIT_PRESETS, ViT, ViTConfig
 
-CONDITIONINGS = ("xattn", "adaln")
+#: how the images reach the head: "xattn", pooled tokens its blocks cross-attend to; "adaln", camera summaries in
+#: its AdaLN conditioning vector only; "both"
+CONDITIONINGS = ("xattn", "adaln", "both")
 BACKBONES = {"vit": ViTConfig, "resnet": ResNetConfig}
 
 
 @dataclass(frozen=True)
 class PolicyConfig:
     preset: str = "tiny"
-    conditioning: str = "xattn"  #: "xattn": pooled cross-attention; "adaln": camera summaries in AdaLN only
+    conditioning: str = "xattn"  #: one of CONDITIONINGS
     vision: ViTConfig | ResNetConfig = field(default_factory=lambda: VIT_PRESETS["tiny"])
     head: HeadConfig = field(default_factory=lambda: HeadConfig(128, 4, 4))
     text_dim: int = 512
@@ -171,15 +173,15 @@ class ABCPolicy(nn.Module):
         self.text_proj = nn.Linear(c.text_dim, d)
         self.proprio = nn.Sequential(nn.Linear(c.state_dim, d), nn.SiLU(), nn.Linear(d, d))
         self.no_proprio = nn.Parameter(torch.zeros(d))  # stands in for a dropped state
-        if c.conditioning == "xattn":
+        inputs = 2 * d
+        if c.conditioning != "adaln":
             self.pool = AttentionPool(d, vw, c.head.heads, c.queries_per_image, c.cameras)
-            inputs = 2 * d
-        else:
+        if c.conditioning != "xattn":
             self.summary = nn.Linear(vw, d)
             self.camera = nn.Parameter(torch.randn(c.cameras, d) * 0.02)
-            inputs = (c.cameras + 2) * d
+            inputs += c.cameras * d
         self.cond = nn.Sequential(nn.Linear(inputs, d), nn.SiLU(), nn.Linear(d, d))
-        self.head = ActionHead(c.head, c.action_dim, c.chunk, cross=c.conditioning == "xattn")
+        self.head = ActionHead(c.head, c.action_dim, c.chunk, cross=c.conditioning != "adaln")
         self._prompt_cache: dict[str, torch.Tensor] = {}
 
     def prompt_embeddings(self, prompts: list[str]) -> torch.Tensor:
@@ -212,9 +214,9 @@ class ABCPolicy(nn.Module):
             proprio = torch.where(drop_proprio[:, None], self.no_proprio.expand_as(proprio), proprio)
         parts.append(proprio)
         memory = None
-        if self.config.conditioning == "xattn":
+        if self.config.conditioning != "adaln":
             memory = self.pool(patches.reshape(b, cams, *patches.shape[1:]))
-        else:
+        if self.config.conditioning != "xattn":
             summaries = self.summary(cls.reshape(b, cams, -1)) + self.camera
             parts = [summaries.flatten(1), *parts]
         return Conditioning(self.cond(torch.cat(parts, dim=-1)), memory)
