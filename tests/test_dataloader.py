@@ -108,6 +108,42 @@ def test_mixture_weights_are_honoured(prepared):
         MixtureSampler([10, 10], [0.5, 0.6], 100)
 
 
+def test_sample_weights_decide_which_steps_of_a_part_are_drawn():
+    weights = [np.r_[np.ones(90), np.full(10, 9.0)], np.ones(50)]  # part 0's last 10 steps: half its weight
+    order = MixtureSampler([100, 50], [0.5, 0.5], 20_000, seed=2, sample_weights=weights).global_order()
+    first = order[order < 100]
+    assert abs(np.mean(first >= 90) - 0.5) < 0.02
+    assert np.bincount(order[order >= 100] - 100, minlength=50).min() > 100  # part 1 stays uniform
+    with pytest.raises(ValueError, match="one per step"):
+        MixtureSampler([100, 50], [0.5, 0.5], 10, sample_weights=[np.ones(100), np.ones(49)])
+    with pytest.raises(ValueError, match="non-negative"):
+        MixtureSampler([2], [1.0], 10, sample_weights=[np.array([1.0, -1.0])])
+
+
+def test_keyframe_scores_mark_where_the_motion_changes(prepared, tmp_path):
+    """An episode that holds still, moves at a constant speed, holds again and closes a gripper: the scores peak
+    where the motion starts and stops, are highest within a horizon of the gripper closing, and are zero while the
+    arm holds or moves steadily."""
+    from abc_core.data.norm import compute_norm_stats
+    from abc_core.video.cache import STATES_ACTIONS
+
+    ds = dataset(prepared, "a")
+    t = np.arange(120, dtype=np.float32)
+    actions = np.zeros((120, 14), np.float32)
+    actions[:, 0] = np.clip(t - 30, 0, 40) / 40  # still until 30, steady until 70, then still
+    actions[100:, 6] = 1.0  # the left gripper closes at 100
+    sa = np.concatenate([actions, actions], axis=1).astype("<f8")
+    (tmp_path / STATES_ACTIONS).write_bytes(sa.tobytes())
+    mine = ChunkDataset([EpisodeRef(str(tmp_path), "x", "e", 120)], compute_norm_stats([sa]), ds.config)
+    scores = mine.keyframe_scores(horizon=10)
+    assert scores.shape == (120,)
+    assert scores[:20].max() == pytest.approx(0, abs=1e-5) and scores[42:58].max() == pytest.approx(0, abs=1e-4)
+    assert (int(np.argmax(scores[:50])), int(np.argmax(scores[50:85])) + 50) == (30, 70)  # starts, stops
+    assert scores[90:110].min() > 2 * scores[:85].max() and scores[110:].max() == pytest.approx(0, abs=1e-5)
+    real = ds.keyframe_scores()  # a prepared dataset's: one per sample, finite, not all equal
+    assert np.isfinite(real).all() and real.std() > 0 and len(real) == len(ds)
+
+
 def test_ranks_shard_the_epoch_without_overlap():
     samplers = [MixtureSampler([100, 50], [0.5, 0.5], 1001, seed=1, rank=r, world_size=4) for r in range(4)]
     shards = [list(s) for s in samplers]

@@ -206,3 +206,25 @@ def test_mixture_weights_decide_what_is_trained_on(cache):
     other_start = sizes[0]  # datasets are sorted by name: "other" first
     share_other = np.mean(picks < other_start)
     assert abs(share_other - 0.2) < 0.02
+
+
+def test_keyframe_weight_draws_the_steps_where_the_motion_changes_more_often(cache):
+    from abc_core.data.dataset import DataConfig
+    from abc_core.data.norm import NormStats
+    from abc_core.train.loop import BatchStream, datasets, keyframe_weights
+
+    refs, norm = cache
+    data, sizes, w = datasets(refs, NormStats.load(norm), DataConfig(image_size=32), None)
+    assert keyframe_weights(data.datasets, 0.0) is None
+    scores = np.concatenate([p.keyframe_scores() for p in data.datasets])
+    top = scores > np.quantile(scores, 0.8)
+    for weight in (0.0, 10.0):
+        weights = keyframe_weights(data.datasets, weight)
+        stream = iter(BatchStream(sizes, w, 100, 0, seed=0, rank=0, world=1, sample_weights=weights))
+        picks = np.array([index for _ in range(100) for _, index in next(stream)])
+        # each part is as likely as before; within it, a step as likely as its weight says
+        per_step = np.concatenate([wp * (1 + weight * p / p.mean()) / (1 + weight * p / p.mean()).sum()
+                                   for wp, p in zip(w, (q.keyframe_scores() for q in data.datasets), strict=True)])
+        expected = per_step[top].sum()
+        assert abs(top[picks].mean() - expected) < 0.03
+        assert expected == pytest.approx(top.mean()) if weight == 0 else expected > 1.2 * top.mean()

@@ -21,6 +21,9 @@ from abc_core.data.norm import NormStats
 from abc_core.video.cache import CacheEpisode
 from abc_core.video.reader import POOL
 
+#: steps either side of a sample that its keyframe score compares (a third of a second)
+KEYFRAME_HORIZON = 10
+
 
 @dataclass(frozen=True)
 class EpisodeRef:
@@ -125,6 +128,21 @@ class ChunkDataset(Dataset):
             "episode_id": ep.episode_id,
             "step": k,
         }
+
+    def keyframe_scores(self, horizon: int = KEYFRAME_HORIZON) -> np.ndarray:
+        """(len(self),): how much each sample's next `horizon` actions change from its last `horizon`, in normalized
+        units: ‖(a[k+h] − a[k]) − (a[k] − a[k−h])‖ within its episode (window). High where the motion starts,
+        stops or turns, or a gripper opens or closes: where the next actions cannot be read off the motion so far
+        and the images must decide; low in the middle of a reach, which proprio alone continues."""
+        scores = []
+        for ep in self.episodes:
+            sa = self._states_actions(ep)
+            end = len(sa) if ep.stop is None else min(ep.stop, len(sa))
+            a = self.norm.actions.normalize(sa[:end, layout.DIM:])
+            k = np.arange(ep.start, ep.start + ep.steps)
+            ahead, behind = a[np.minimum(k + horizon, end - 1)], a[np.maximum(k - horizon, 0)]
+            scores.append(np.linalg.norm(ahead - 2 * a[np.minimum(k, end - 1)] + behind, axis=1))
+        return np.concatenate(scores)
 
     def _decoded(self, uri: str, steps: Sequence[int]) -> dict[str, np.ndarray]:
         """Per camera role, (N, S, S, 3) frames at `steps`, at the model's size."""

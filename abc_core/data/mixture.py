@@ -24,10 +24,11 @@ def weights_by_hours(hours: Mapping[str, float]) -> dict[str, float]:
 
 class MixtureSampler(Sampler[int]):
     """Indices into `ConcatDataset(parts)`: per draw a part chosen with probability `weights[i]`, then a step of
-    that part uniformly. `num_samples` draws per epoch, split across `world_size` ranks without overlap."""
+    that part, uniformly or in proportion to `sample_weights[i]` (one non-negative weight per step of part i).
+    `num_samples` draws per epoch, split across `world_size` ranks without overlap."""
 
     def __init__(self, sizes: Sequence[int], weights: Sequence[float], num_samples: int, *, seed: int = 0,
-                 rank: int = 0, world_size: int = 1):
+                 rank: int = 0, world_size: int = 1, sample_weights: Sequence[np.ndarray] | None = None):
         if len(sizes) != len(weights) or not sizes:
             raise ValueError(f"{len(sizes)} datasets but {len(weights)} weights")
         if any(s <= 0 for s, w in zip(sizes, weights, strict=True) if w > 0):
@@ -38,6 +39,15 @@ class MixtureSampler(Sampler[int]):
         if abs(w.sum() - 1.0) > 1e-6:
             raise ValueError(f"mixture weights sum to {w.sum():.6f}, expected 1")
         self.sizes, self.weights = list(sizes), w
+        self.cdfs = None
+        if sample_weights is not None:
+            if [len(x) for x in sample_weights] != self.sizes:
+                raise ValueError(f"sample weights of lengths {[len(x) for x in sample_weights]}: expected one per "
+                                 f"step of each part, {self.sizes}")
+            cdfs = [np.cumsum(np.asarray(x, dtype=np.float64)) for x in sample_weights]
+            if any((np.asarray(x) < 0).any() or c[-1] <= 0 for x, c in zip(sample_weights, cdfs, strict=True)):
+                raise ValueError("sample weights must be non-negative with a positive sum in every part")
+            self.cdfs = [c / c[-1] for c in cdfs]
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)[:-1]])
         self.num_samples, self.seed, self.rank, self.world_size = num_samples, seed, rank, world_size
         self.epoch = 0
@@ -50,7 +60,14 @@ class MixtureSampler(Sampler[int]):
         total = math.ceil(self.num_samples / self.world_size) * self.world_size
         rng = np.random.default_rng([self.seed, self.epoch])
         part = rng.choice(len(self.sizes), size=total, p=self.weights)
-        within = (rng.random(total) * np.asarray(self.sizes)[part]).astype(np.int64)
+        u = rng.random(total)
+        if self.cdfs is None:
+            within = (u * np.asarray(self.sizes)[part]).astype(np.int64)
+        else:
+            within = np.empty(total, dtype=np.int64)
+            for i, cdf in enumerate(self.cdfs):
+                mine = part == i
+                within[mine] = np.minimum(np.searchsorted(cdf, u[mine], side="right"), len(cdf) - 1)
         return self.offsets[part] + within
 
     def __iter__(self) -> Iterator[int]:

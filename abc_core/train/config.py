@@ -69,6 +69,10 @@ class TrainConfig:
                                   "rotation and crop where augment_geometry says")
     augment_geometry: bool | None = setting(None, "rotate and crop the top view (ABC's, for real cameras that are "
                                                   "never placed twice alike)" + by_preset("augment_geometry"))
+    keyframe_weight: float = setting(0.0, "draw samples where the motion starts, stops, turns or a gripper acts "
+                                          "more often: each in proportion to 1 + this × its keyframe score (the "
+                                          "change between the actions before and after it) over the mean; 0: "
+                                          "uniform")
     seed: int = setting(0, "seed of the data order and every random draw")
     device: str = setting("auto", "auto (CUDA when available), cpu, cuda, cuda:N")
 
@@ -87,6 +91,8 @@ class TrainConfig:
             raise ValueError("loader_workers and warmup_steps must be >= 0")
         if self.ema_decay is not None and not 0 < self.ema_decay < 1:
             raise ValueError(f"ema_decay {self.ema_decay}: expected between 0 and 1 (or none)")
+        if self.keyframe_weight < 0:
+            raise ValueError(f"keyframe_weight {self.keyframe_weight}: expected >= 0")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads {self.threads}: expected >= 1")
         object.__setattr__(self, "betas", tuple(self.betas))  # JSON and Prefect hand it over as a list

@@ -78,13 +78,15 @@ class BatchStream(Sampler[list[tuple[int, int]]]):
     the mixture's draws), starting at global micro-batch `start`: the data position a resume continues from."""
 
     def __init__(self, sizes: list[int], weights: list[float], micro_batch: int, start: int, seed: int, rank: int,
-                 world: int):
+                 world: int, sample_weights: list[np.ndarray] | None = None):
         self.sizes, self.weights, self.micro_batch = sizes, weights, micro_batch
+        self.sample_weights = sample_weights
         self.start, self.seed, self.rank, self.world = start, seed, rank, world
         self.epoch_len = sum(sizes)
 
     def order(self, epoch: int) -> np.ndarray:
-        sampler = MixtureSampler(self.sizes, self.weights, self.epoch_len, seed=self.seed)
+        sampler = MixtureSampler(self.sizes, self.weights, self.epoch_len, seed=self.seed,
+                                 sample_weights=self.sample_weights)
         sampler.set_epoch(epoch)
         return sampler.global_order()[: self.epoch_len]
 
@@ -196,6 +198,15 @@ def datasets(episodes: list[EpisodeRef], norm: NormStats, config: DataConfig,
     else:
         w = normalize_weights(dict(zip(names, sizes, strict=True)))
     return Mixture(parts), sizes, [w[n] for n in names]
+
+
+def keyframe_weights(parts: list[ChunkDataset], weight: float) -> list[np.ndarray] | None:
+    """Per part, each sample's chance of being drawn relative to the others: 1 + weight · its keyframe score over
+    the part's mean score (None when weight is 0: uniform)."""
+    if not weight:
+        return None
+    scores = [p.keyframe_scores() for p in parts]
+    return [1 + weight * s / max(float(s.mean()), 1e-9) for s in scores]
 
 
 @torch.no_grad()
@@ -348,7 +359,8 @@ class Trainer:
             image_size=size, frame_memory_gb=cfg.frame_memory_gb))
         applied["frames_in_memory_gb"] = round(sum(p.frame_bytes for p in [*train_set.datasets, val_set]
                                                    if p.keeps_frames) / 2 ** 30, 3)
-        stream = BatchStream(sizes, weights, self.micro_batch, self.position, cfg.seed, self.rank, self.world)
+        stream = BatchStream(sizes, weights, self.micro_batch, self.position, cfg.seed, self.rank, self.world,
+                             keyframe_weights(train_set.datasets, cfg.keyframe_weight))
         extra = {"persistent_workers": True, "multiprocessing_context": "forkserver"} if cfg.loader_workers else {}
         batches = iter(DataLoader(train_set, batch_sampler=stream, num_workers=cfg.loader_workers, **extra))
         if self.main:  # the run folder says what it trains on: a DAgger round continues from it
