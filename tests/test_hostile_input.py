@@ -330,3 +330,32 @@ def test_a_recorder_file_that_is_a_fifo_fails_its_episode_instead_of_blocking(tm
     os.mkfifo(folder / "states.npy")  # opening it for reading would wait for a writer forever
     with pytest.raises(EpisodeError, match="states.npy is not a regular file"):
         recorder.read(source_uri(folder))
+
+
+def test_mcap_and_lerobot_files_that_are_fifos_fail_their_episodes_instead_of_blocking(tmp_path):
+    from abc_mcap_builder import McapEpisode, write_episode
+    from lerobot_builder import write_lerobot_v3
+    from test_lerobot import make_episodes
+
+    from abc_core.episode import EpisodeError
+    from abc_core.formats import abc_mcap, lerobot
+    from abc_core.formats.source import source_uri
+
+    def fifo(path: Path) -> Path:
+        path.unlink()
+        os.mkfifo(path)  # opening it for reading would wait for a writer forever
+        return path
+
+    mcap = fifo(write_episode(tmp_path / "mcap", McapEpisode(episode_id="fifo-0001")))
+    with pytest.raises(EpisodeError, match="MCAP file is not a regular file") as failed:
+        abc_mcap.read(source_uri(mcap))
+    assert str(mcap) in str(failed.value)
+    root = tmp_path / "lr"
+    write_lerobot_v3(root, make_episodes())
+    video = fifo(sorted(root.glob("videos/**/*.mp4"))[0])
+    with pytest.raises(EpisodeError, match=r"video file videos/.* is not a regular file"):
+        lerobot.read(source_uri(root, episode_index=0))
+    data = fifo(sorted(root.glob("data/**/*.parquet"))[0])
+    with pytest.raises(EpisodeError, match=r"data file data/.* is not a regular file") as failed:
+        lerobot.read(source_uri(root, episode_index=0))
+    assert str(data) in str(failed.value) and video.exists()

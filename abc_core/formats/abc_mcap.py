@@ -26,7 +26,7 @@ from abc_core.episode import (
     is_episode_folder,
     subtasks_from_times,
 )
-from abc_core.formats.source import source_path, source_uri
+from abc_core.formats.source import source_path, source_uri, unreadable
 from abc_core.video.decode import H264Decoder
 
 FILE_NAME = "episode.mcap"
@@ -84,8 +84,8 @@ def _stamp(message, log_time: int) -> int:
 def read(uri: str, **options: object) -> Episode:
     path = source_path(uri)[0]
     name = episode_name(guess_id(uri))
-    if not path.is_file():
-        raise EpisodeError(name, "no such MCAP file", path)
+    if problem := unreadable(path, "MCAP file"):
+        raise EpisodeError(name, problem, path)
     if path.stat().st_size == 0:
         raise EpisodeError(name, "empty MCAP file (0 bytes)", path)
     streams: dict[str, _Stream] = {}

@@ -35,7 +35,7 @@ import pyarrow.parquet as pq
 
 from abc_core import layout
 from abc_core.episode import Episode, EpisodeError, Frames, episode_name
-from abc_core.formats.source import source_path, source_uri
+from abc_core.formats.source import source_path, source_uri, unreadable
 from abc_core.video.decode import count_video_frames, iter_video
 
 INFO_PATH = "meta/info.json"
@@ -127,8 +127,8 @@ class _Dataset:
     @classmethod
     def open(cls, root: Path) -> _Dataset:
         path = root / INFO_PATH
-        if not path.is_file():
-            raise _Bad(f"missing {INFO_PATH} (not a LeRobot dataset root)", path)
+        if problem := unreadable(path, INFO_PATH):
+            raise _Bad(f"{problem} (not a LeRobot dataset root)" if problem.startswith("missing") else problem, path)
         try:
             info = json.loads(path.read_text())
         except (OSError, ValueError) as e:
@@ -169,8 +169,8 @@ class _Dataset:
 
     def _jsonl(self, rel: str) -> list[dict]:
         path = self.root / rel
-        if not path.is_file():
-            raise _Bad(f"missing {rel}", path)
+        if problem := unreadable(path, rel):
+            raise _Bad(problem, path)
         try:
             return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
         except ValueError as e:
@@ -199,8 +199,8 @@ class _Dataset:
     def task_by_index(self, task_index: int) -> str:
         if self.v3:
             path = self.root / TASKS_PARQUET
-            if not path.is_file():
-                raise _Bad(f"missing {TASKS_PARQUET}", path)
+            if problem := unreadable(path, TASKS_PARQUET):
+                raise _Bad(problem, path)
             table = pq.read_table(path)
             # LeRobot writes the task strings as the pandas index, named "task" (unnamed in older writers).
             text = next((c for c in ("task", "__index_level_0__") if c in table.column_names), None)
@@ -313,8 +313,8 @@ def _read(ds: _Dataset, index: int, mapping: LeRobotMapping, uri: str) -> Episod
     state_width = _vector_width(ds, mapping.state_key, "state", mapping.state_indices)
     action_width = _vector_width(ds, mapping.action_key, "action", mapping.action_indices)
     data_path = ds.data_file(index, meta)
-    if not data_path.is_file():
-        raise _Bad(f"missing data file {data_path.relative_to(ds.root)}", data_path)
+    if problem := unreadable(data_path, f"data file {data_path.relative_to(ds.root)}"):
+        raise _Bad(problem, data_path)
     table = _episode_rows(data_path, index, [mapping.state_key, mapping.action_key])
     if table.num_rows != length:
         raise _Bad(f"{table.num_rows} data rows for episode {index}, its metadata says length {length}",
@@ -331,8 +331,8 @@ def _read(ds: _Dataset, index: int, mapping: LeRobotMapping, uri: str) -> Episod
     videos: dict[str, tuple[Path, float | None, float | None]] = {}
     for role, key in cameras.items():
         path, start, end = ds.video(index, meta, key)
-        if not path.is_file():
-            raise _Bad(f"missing video file {path.relative_to(ds.root)} for camera {role} ({key})", path)
+        if problem := unreadable(path, f"video file {path.relative_to(ds.root)} for camera {role} ({key})"):
+            raise _Bad(problem, path)
         try:
             count = count_video_frames(path) if start is None else _count_frames_in_window(path, start, end)
         except av.FFmpegError as e:

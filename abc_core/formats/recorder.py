@@ -35,7 +35,7 @@ from abc_core.episode import (
     episode_id_of,
     episode_name,
 )
-from abc_core.formats.source import source_path, source_uri
+from abc_core.formats.source import source_path, source_uri, unreadable
 from abc_core.video.decode import count_video_frames, iter_video
 from abc_core.video.encode import EncoderSettings, VideoWriter
 
@@ -89,11 +89,11 @@ def _episode(folder: Path, meta: dict, name: str, uri: str) -> Episode:
         raise EpisodeError(name, f"fps {meta['fps']}, expected {layout.FPS}", meta_path)
 
     def load(file: str) -> np.ndarray:
-        if (folder / file).exists() and not (folder / file).is_file():  # a FIFO or a device would block or never end
-            raise EpisodeError(name, f"{file} is not a regular file", folder / file)
+        if problem := unreadable(folder / file, file):
+            raise EpisodeError(name, problem, folder / file)
         try:
             return np.load(folder / file).astype(np.float64)
-        except (FileNotFoundError, ValueError) as e:
+        except (OSError, ValueError) as e:
             raise EpisodeError(name, f"cannot read {file}: {e}", folder / file) from e
 
     states, actions = load("states.npy"), load("actions.npy")
@@ -106,8 +106,8 @@ def _episode(folder: Path, meta: dict, name: str, uri: str) -> Episode:
             raise EpisodeError(name, f"camera {role}: file {ascii(cameras[role])}, expected a file name in the "
                                      "episode folder", meta_path)
         video = folder / cameras[role]
-        if not video.is_file():
-            raise EpisodeError(name, f"missing video file {cameras[role]} for camera {role}", video)
+        if problem := unreadable(video, f"video file {cameras[role]} for camera {role}"):
+            raise EpisodeError(name, problem, video)
         n = count_video_frames(video)
         if n != len(states):
             raise EpisodeError(name, f"{n} video frames in {cameras[role]}, {len(states)} state rows", video)

@@ -19,3 +19,13 @@ def source_path(uri: str) -> tuple[Path, dict[str, str]]:
     if parts.scheme != "file":
         raise ValueError(f"{uri}: expected a file:// source URI")
     return Path(unquote(parts.path)), dict(parse_qsl(parts.fragment))
+
+
+def unreadable(path: Path, what: str) -> str | None:
+    """Why `path` cannot be read as `what`, or None: missing, or not a regular file (a FIFO or a device would
+    block a reader or never end; a folder is not a file)."""
+    if not path.exists():
+        return f"missing {what}"
+    if not path.is_file():
+        return f"{what} is not a regular file"
+    return None
