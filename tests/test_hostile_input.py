@@ -74,6 +74,50 @@ def test_an_episode_id_that_walks_out_of_the_workspace_fails_and_touches_nothing
     assert "expected a letter or digit" in failed["error"] and str(folders[1]) in failed["error"]
 
 
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_episodes_linked_from_outside_the_source_root_are_read_where_they_are_and_never_written(workspace, tmp_path):
+    """The decision: a symbolic link under a source root is followed, as the user laid it out (a dataset put
+    together from several disks; the Hugging Face cache, whose snapshot files all link to its blob store), and
+    the catalog records where the data really is. Nothing is ever written, moved or deleted through a link: the
+    folders outside are byte for byte as they were, after a run and a rerun."""
+    from abc_mcap_builder import McapEpisode, write_episode
+    from lerobot_builder import write_lerobot_v3
+    from test_lerobot import make_episodes
+
+    from flows.prepare_data import prepare_data
+
+    outside, roots = tmp_path / "elsewhere", {f: tmp_path / f for f in ("recorder", "abc-mcap", "lerobot")}
+    real = synthetic.write_dataset(outside / "rec", episodes=1, seconds=1.0, size=(64, 48), seed=4)[0]
+    roots["recorder"].mkdir()
+    (roots["recorder"] / real.name).symlink_to(real, target_is_directory=True)
+    mcap = write_episode(outside / "mcap", McapEpisode(episode_id="linked-0001")).parent
+    (roots["abc-mcap"] / mcap.parent.name).mkdir(parents=True)
+    (roots["abc-mcap"] / mcap.parent.name / mcap.name).symlink_to(mcap, target_is_directory=True)
+    write_lerobot_v3(roots["lerobot"], make_episodes())
+    blobs = outside / "blobs"
+    blobs.mkdir()
+    for video in roots["lerobot"].glob("videos/**/*.mp4"):  # the hub cache's layout: every file a link to a blob
+        blob = blobs / f"{len(list(blobs.iterdir()))}.mp4"
+        video.rename(blob)
+        video.symlink_to(blob)
+    before = _snapshot(outside)
+
+    for _ in range(2):  # a run, then a rerun
+        for fmt, root in roots.items():
+            prepare_data([str(root)], fmt, fmt, val_fraction=0.0)
+    assert _snapshot(outside) == before and not any(p.name.startswith(".tmp") for p in outside.rglob("*"))
+    catalog = Catalog(workspace.catalog_path)
+    rows = {fmt: catalog.episodes(fmt) for fmt in roots}
+    assert all(r["status"] == "indexed" for rs in rows.values() for r in rs) and all(rows.values())
+    assert [r["source_uri"] for r in rows["recorder"]] == [real.resolve().as_uri()]
+    assert [r["source_uri"] for r in rows["abc-mcap"]] == [(mcap / "episode.mcap").resolve().as_uri()]
+    assert len(rows["lerobot"]) == len(make_episodes())
+
+
 @pytest.mark.usefixtures("prefect_harness")
 def test_each_broken_episode_json_fails_its_own_episode_with_the_reason_and_the_rest_go_on(workspace, tmp_path):
     from flows.prepare_data import prepare_data
