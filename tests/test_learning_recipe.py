@@ -94,6 +94,7 @@ def test_the_top_views_rotation_and_crop_are_an_option(cache):  # noqa: F811
         assert torch.equal(images[0], plain[0]) != geometry
     assert augmentation(TrainConfig(augment=False)) is None
     assert TrainConfig().for_preset("xL").augment_geometry  # ABC's recipe keeps them
+    assert not TrainConfig().for_preset("tiny").augment_geometry  # the fixed sim camera's recipe (README: learning)
 
 
 def test_a_dimension_that_never_moves_is_normalized_at_the_floor_and_flagged():

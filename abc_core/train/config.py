@@ -10,7 +10,7 @@ SCHEDULES = ("constant", "cosine", "linear")
 #: what a setting left at none becomes, by model preset: the tiny preset's recipe for a CPU (README: learning)
 #: and, for the paper's sizes, ABC's
 PRESET_RECIPES = {
-    "tiny": {"lr": 3e-4, "warmup_steps": 100, "schedule": "cosine", "freeze_text": True, "augment_geometry": True},
+    "tiny": {"lr": 3e-4, "warmup_steps": 100, "schedule": "cosine", "freeze_text": True, "augment_geometry": False},
     "paper": {"lr": 1e-4, "warmup_steps": 1000, "schedule": "constant", "freeze_text": False,
               "augment_geometry": True},
 }
