@@ -23,6 +23,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from bench.looking import arm
 from bench.machine import use_workspace
 
 DATASET = "sim-bottles1"
@@ -31,14 +32,14 @@ SETTINGS = {  # AugmentConfig fields per setting; None: no augmentation
     "none": None,
     "colour jitter": {"max_rotation_deg": 0.0, "min_crop": 1.0},
     "top-view rotation and crop": {"brightness": 0.0, "contrast": 0.0, "saturation": 0.0},
-    "both (training's default)": {},
+    "both (the paper recipe's)": {},
 }
 
 
 def first_arm(states_actions: np.ndarray) -> int:
-    """0: the left arm (joints 0..6) moves further over the first 40 steps; 1: the right."""
-    moved = np.abs(states_actions[min(40, len(states_actions) - 1), :14] - states_actions[0, :14])
-    return int(moved[7:].max() > moved[:7].max())
+    """0: the left arm moves further over the first 40 steps; 1: the right (as bench.looking reads a chunk)."""
+    states = states_actions[:41, :14]
+    return int(arm(states, states[0]) == "R")
 
 
 def held_out(catalog) -> dict[str, list]:

@@ -128,7 +128,7 @@ class _Dataset:
     def open(cls, root: Path) -> _Dataset:
         path = root / INFO_PATH
         if problem := unreadable(path, INFO_PATH):
-            raise _Bad(f"{problem} (not a LeRobot dataset root)" if problem.startswith("missing") else problem, path)
+            raise _Bad(f"{problem} (not a LeRobot dataset root)", path)
         try:
             info = json.loads(path.read_text())
         except (OSError, ValueError) as e:
