@@ -60,7 +60,7 @@ class Blindfold(nn.Module):
 
     def __init__(self, width: int):
         super().__init__()
-        self.width = width
+        self.width = self.summary_width = width
         self.token = nn.Parameter(torch.randn(1, 1, width) * 0.02)
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -18,7 +18,7 @@ from abc_core.models.policy import (
     head_parameters,
     preset,
 )
-from abc_core.models.resnet import ResNetConfig, SpatialSoftmax
+from abc_core.models.resnet import ResNet, ResNetConfig, SpatialSoftmax
 from abc_core.models.text import ClipTokenizer, byte_characters, load_clip_text
 from abc_core.models.vit import CLIP_MEAN, CLIP_STD, VIT_PRESETS, Rope2D, ViT, ViTConfig
 from abc_core.models.weights import WeightsError, load_vision
@@ -333,6 +333,8 @@ def test_config_of_a_resnet_policy_round_trips_and_refuses_vit_weights():
         replace(config, vision_weights="dinov3.pth")
     with pytest.raises(ValueError, match="backbone 'cnn'"):
         preset("tiny", backbone="cnn")
+    with pytest.raises(ValueError, match="summary 'keypoints' with readout 'attention'"):
+        ResNetConfig(readout="attention", summary="keypoints")
 
 
 def test_spatial_softmax_finds_where_a_feature_is():
@@ -349,13 +351,40 @@ def test_spatial_softmax_finds_where_a_feature_is():
     assert torch.allclose(where["xy"], torch.tensor([6 / 8 * 2 - 1, 1 / 4 * 2 - 1]), atol=1e-3)  # (x, y) in [-1, 1]
 
 
-def test_a_resnet_policy_learns_actions_that_depend_on_where_an_object_is():
-    """The action is the position of a bright square: only a backbone that locates it can fit the chunks. (Flow
-    times drawn towards noise, as the tiny recipe does: with uniform times this takes several times the steps.)"""
+def test_the_keypoint_summary_says_where_each_keypoint_is():
+    """Two keypoints that swap places: the tokens' mean cannot tell the two images apart, the keypoint summary
+    can."""
+    net = ResNet(ResNetConfig(image_size=32, widths=(8, 16), blocks=(1, 1), keypoints=2, width=16, summary="keypoints"))
+    swapped = {}
+
+    def fake_readout(features):  # keypoint 0 left and 1 right, or the other way round; same features at both
+        where = torch.tensor([[[-0.5, 0.0], [0.5, 0.0]]]).expand(len(features), -1, -1)
+        where = where.flip(1) if swapped["yes"] else where
+        return net.readout.proj(torch.cat([where, torch.ones(*where.shape[:2], 16)], -1)), where
+
+    net.readout.forward = fake_readout
+    out = []
+    for swapped["yes"] in (False, True):
+        with torch.no_grad():
+            out.append(net(torch.rand(1, 3, 32, 32))[0])
+    assert not torch.allclose(out[0], out[1], atol=1e-3)
+    net.config = replace(net.config, summary="mean")
+    with torch.no_grad():
+        means = [None, None]
+        for i, swapped["yes"] in enumerate((False, True)):
+            means[i] = net(torch.rand(1, 3, 32, 32))[0]
+    assert torch.allclose(means[0], means[1], atol=1e-5)
+
+
+@pytest.mark.parametrize(("conditioning", "summary"), [("xattn", "mean"), ("adaln", "keypoints")])
+def test_a_resnet_policy_learns_actions_that_depend_on_where_an_object_is(conditioning, summary):
+    """The action is the position of a bright square: only a backbone that locates it can fit the chunks, through
+    the pooled tokens (xattn) or the keypoint summary alone (adaln). (Flow times drawn towards noise, as the tiny
+    recipe does: with uniform times this takes several times the steps.)"""
     torch.manual_seed(0)
-    vision = ResNetConfig(image_size=32, widths=(8, 16), blocks=(1, 1), keypoints=8, width=32)
-    policy = ABCPolicy(PolicyConfig(vision=vision, head=HeadConfig(64, 2, 4), text_dim=32, chunk=8, max_prefix=3,
-                                    p_drop_proprio=0.0, time_alpha=3.0))
+    vision = ResNetConfig(image_size=32, widths=(8, 16), blocks=(1, 1), keypoints=8, width=32, summary=summary)
+    policy = ABCPolicy(PolicyConfig(conditioning=conditioning, vision=vision, head=HeadConfig(64, 2, 4), text_dim=32,
+                                    chunk=8, max_prefix=3, p_drop_proprio=0.0, time_alpha=3.0))
     g = torch.Generator().manual_seed(3)
 
     def squares(b):
@@ -426,3 +455,20 @@ def test_where_the_images_reach_the_head(conditioning, vector_sees_images, memor
     assert (not torch.allclose(a.vector, b.vector)) == vector_sees_images
     assert (a.memory is not None) == memory
     assert policy.head.blocks[0].cross == memory
+
+
+def test_the_auxiliary_action_loss_reaches_the_vision_encoder_from_the_first_step():
+    """Through the head, the images reach the loss only once its zero-initialised AdaLN gates have grown; the
+    auxiliary regression from the camera summaries gives the encoder a gradient at once. Training only: the
+    val loss stays the flow loss."""
+    data, draws = batch(), micro_policy().draw(4, torch.Generator().manual_seed(0))
+    grads = {}
+    for weight in (0.0, 1.0):
+        policy = micro_policy(aux_action_weight=weight).train()
+        policy.loss(data, draws).backward()
+        grads[weight] = policy.vision.patch_embed.proj.weight.grad.abs().sum().item()
+    assert grads[0.0] == 0.0 < grads[1.0]
+    with torch.no_grad():
+        assert policy.eval().loss(data, draws) == micro_policy().eval().loss(data, draws)
+    with pytest.raises(ValueError, match="aux_action_weight"):
+        PolicyConfig(aux_action_weight=-1.0)

@@ -45,6 +45,9 @@ class PolicyConfig:
     p_operator: float = 0.2  #: conditioning dropout: operator id appended to the prompt with this probability
     p_subtask: float = 0.2  #: subtask appended (where annotated)
     p_drop_proprio: float = 0.1
+    #: weight of an auxiliary loss in training: the action chunk regressed from the camera summaries alone (no
+    #: proprio, no prompt), which hands the vision encoder a direct gradient towards what decides the actions; 0: none
+    aux_action_weight: float = 0.0
     vision_weights: str | None = None  #: DINOv3 or CLIP weights file the vision encoder starts from
     text_weights: str | None = None  #: a CLIP folder (weights, vocab.json, merges.txt); None: the built-in encoder
     text_dims: tuple[int, int, int, int] | None = None  #: CLIP text (vocab, width, depth, context), once loaded
@@ -58,6 +61,8 @@ class PolicyConfig:
             raise ValueError(f"time_alpha {self.time_alpha}: expected > 0")
         if self.flow_draws < 1:
             raise ValueError(f"flow_draws {self.flow_draws}: expected >= 1")
+        if self.aux_action_weight < 0:
+            raise ValueError(f"aux_action_weight {self.aux_action_weight}: expected >= 0")
         if self.vision_weights and self.vision.kind != "vit":
             raise ValueError(f"vision_weights {self.vision_weights}: pretrained weights are for a ViT backbone, "
                              f"not {self.vision.kind}")
@@ -133,6 +138,7 @@ class Conditioning:
 
     vector: torch.Tensor  # (B, width)
     memory: torch.Tensor | None  # (B, M, width) for xattn
+    images: torch.Tensor | None = None  # (B, cameras · summary width): the vision encoder's per-camera summaries
 
 
 def compose_prompt(prompt: str, operator: str = "", subtask: str = "") -> str:
@@ -177,10 +183,13 @@ class ABCPolicy(nn.Module):
         if c.conditioning != "adaln":
             self.pool = AttentionPool(d, vw, c.head.heads, c.queries_per_image, c.cameras)
         if c.conditioning != "xattn":
-            self.summary = nn.Linear(vw, d)
+            self.summary = nn.Linear(self.vision.summary_width, d)
             self.camera = nn.Parameter(torch.randn(c.cameras, d) * 0.02)
             inputs += c.cameras * d
         self.cond = nn.Sequential(nn.Linear(inputs, d), nn.SiLU(), nn.Linear(d, d))
+        if c.aux_action_weight:
+            self.aux = nn.Sequential(nn.Linear(c.cameras * self.vision.summary_width, d), nn.SiLU(),
+                                     nn.Linear(d, c.chunk * c.action_dim))
         self.head = ActionHead(c.head, c.action_dim, c.chunk, cross=c.conditioning != "adaln")
         self._prompt_cache: dict[str, torch.Tensor] = {}
 
@@ -219,7 +228,7 @@ class ABCPolicy(nn.Module):
         if self.config.conditioning != "xattn":
             summaries = self.summary(cls.reshape(b, cams, -1)) + self.camera
             parts = [summaries.flatten(1), *parts]
-        return Conditioning(self.cond(torch.cat(parts, dim=-1)), memory)
+        return Conditioning(self.cond(torch.cat(parts, dim=-1)), memory, cls.reshape(b, -1))
 
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cond: Conditioning) -> torch.Tensor:
         return self.head(x_t, t, cond.vector, cond.memory)
@@ -273,13 +282,25 @@ class ABCPolicy(nn.Module):
         cond = self.encode(batch["images"], batch["state"], prompts, draws.drop_proprio.to(actions.device))
         x_t, t_tok, target, in_prefix = self.flow_inputs(actions, draws)
         k = draws.t.shape[1]
+        aux = self.aux_loss(cond, batch) if self.training and self.config.aux_action_weight else None
         if k > 1:
             cond = Conditioning(cond.vector.repeat_interleave(k, 0),
                                 None if cond.memory is None else cond.memory.repeat_interleave(k, 0))
         error = F.mse_loss(self.velocity(x_t, t_tok, cond), target, reduction="none").mean(-1)
         weight = (~in_prefix & ~batch["action_is_pad"].to(actions.device).repeat_interleave(k, 0)).float()
         per_sample = (error * weight).sum(1) / weight.sum(1).clamp(min=1.0)
+        if aux is not None:
+            return per_sample.mean() + self.config.aux_action_weight * aux.mean()
         return per_sample.mean()
+
+    def aux_loss(self, cond: Conditioning, batch: dict) -> torch.Tensor:
+        """(B,) squared error of the chunk regressed from the camera summaries alone, over the steps inside the
+        episode (normalized units)."""
+        actions = batch["actions"]
+        predicted = self.aux(cond.images).view(len(actions), self.config.chunk, -1)[:, : actions.shape[1]]
+        inside = (~batch["action_is_pad"].to(actions.device)).float()
+        error = F.mse_loss(predicted, actions, reduction="none").mean(-1)
+        return (error * inside).sum(1) / inside.sum(1).clamp(min=1.0)
 
     # -- inference ----------------------------------------------------------------------------------------------
     @torch.no_grad()

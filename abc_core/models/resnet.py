@@ -15,6 +15,9 @@ from torch import nn
 from abc_core.models.layers import PixelInput
 
 READOUTS = ("spatial_softmax", "attention")
+#: what the per-image summary is: "mean", the tokens' mean; "keypoints" (spatial softmax only), every keypoint's
+#: (x, y) side by side, as robomimic and Diffusion Policy flatten theirs
+SUMMARIES = ("mean", "keypoints")
 
 
 @dataclass(frozen=True)
@@ -27,6 +30,7 @@ class ResNetConfig:
     groups: int = 8  #: GroupNorm groups
     readout: str = "spatial_softmax"  #: "spatial_softmax": keypoint tokens; "attention": one token per map cell
     keypoints: int = 32  #: spatial-softmax keypoints per image
+    summary: str = "mean"  #: one of SUMMARIES
     width: int = 128  #: token width handed to the policy
     mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
     std: tuple[float, float, float] = (0.229, 0.224, 0.225)
@@ -36,6 +40,9 @@ class ResNetConfig:
             raise ValueError(f"ResNetConfig kind {self.kind!r}: expected 'resnet'")
         if self.readout not in READOUTS:
             raise ValueError(f"readout {self.readout!r}: expected one of {', '.join(READOUTS)}")
+        if self.summary not in SUMMARIES or (self.summary == "keypoints" and self.readout != "spatial_softmax"):
+            raise ValueError(f"summary {self.summary!r} with readout {self.readout!r}: expected 'mean', or "
+                             f"'keypoints' with the spatial_softmax readout")
         if len(self.widths) != len(self.blocks) or not self.widths:
             raise ValueError(f"widths {self.widths} and blocks {self.blocks}: expected one of each per stage")
         if any(w % self.groups for w in self.widths):
@@ -73,7 +80,8 @@ class BasicBlock(nn.Module):
 
 class SpatialSoftmax(nn.Module):
     """K learned keypoints per image: a 1×1 conv scores each cell, a softmax (learned temperature) over the map
-    gives each keypoint's expected (x, y) in [-1, 1] and the features pooled there; a token is both, projected."""
+    gives each keypoint's expected (x, y) in [-1, 1] and the features pooled there; a token is both, projected.
+    Returns (tokens (N, K, width), the keypoints' (x, y) (N, K, 2))."""
 
     def __init__(self, channels: int, keypoints: int, width: int):
         super().__init__()
@@ -82,7 +90,7 @@ class SpatialSoftmax(nn.Module):
         self.proj = nn.Linear(channels + 2, width)
         self.keypoint = nn.Parameter(torch.randn(keypoints, width) * 0.02)
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         n, c, h, w = features.shape
         attn = (self.score(features).flatten(2) / self.log_temperature.exp()).softmax(-1)  # (N, K, HW)
         ys = torch.linspace(-1, 1, h, device=features.device, dtype=features.dtype)
@@ -90,7 +98,7 @@ class SpatialSoftmax(nn.Module):
         grid = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), -1).reshape(h * w, 2)
         where = attn @ grid  # (N, K, 2)
         what = attn @ features.flatten(2).transpose(1, 2)  # (N, K, C)
-        return self.proj(torch.cat([where, what], -1)) + self.keypoint
+        return self.proj(torch.cat([where, what], -1)) + self.keypoint, where
 
 
 class MapTokens(nn.Module):
@@ -101,13 +109,14 @@ class MapTokens(nn.Module):
         self.proj = nn.Linear(channels, width)
         self.position = nn.Parameter(torch.randn(1, cells, width) * 0.02)
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.proj(features.flatten(2).transpose(1, 2)) + self.position
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, None]:
+        return self.proj(features.flatten(2).transpose(1, 2)) + self.position, None  # no keypoints
 
 
 class ResNet(nn.Module):
-    """Images (N, 3, S, S) in [0, 1] -> (summary (N, width), tokens (N, T, width)), both normalized; the summary is
-    the tokens' mean."""
+    """Images (N, 3, S, S) in [0, 1] -> (summary (N, summary_width), tokens (N, T, width)). The summary is the
+    normalized tokens' mean, or the keypoints' (x, y) in [-1, 1] (the config's `summary`): a mean of keypoint
+    tokens is a linear function of the keypoints' mean position, so it cannot say where any one keypoint is."""
 
     def __init__(self, config: ResNetConfig):
         super().__init__()
@@ -129,6 +138,11 @@ class ResNet(nn.Module):
     def width(self) -> int:
         return self.config.width
 
+    @property
+    def summary_width(self) -> int:
+        return 2 * self.config.keypoints if self.config.summary == "keypoints" else self.config.width
+
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        tokens = self.norm(self.readout(self.stages(self.stem(self.pixels(images)))))
-        return tokens.mean(1), tokens
+        tokens, where = self.readout(self.stages(self.stem(self.pixels(images))))
+        tokens = self.norm(tokens)
+        return (where.flatten(1) if self.config.summary == "keypoints" else tokens.mean(1)), tokens

@@ -135,6 +135,10 @@ class ViT(nn.Module):
     def width(self) -> int:
         return self.config.width
 
+    @property
+    def summary_width(self) -> int:
+        return self.config.width
+
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         c = self.config
         x = self.patch_embed(self.pixels(images))
