@@ -355,25 +355,20 @@ def test_the_keypoint_summary_says_where_each_keypoint_is():
     """Two keypoints that swap places: the tokens' mean cannot tell the two images apart, the keypoint summary
     can."""
     net = ResNet(ResNetConfig(image_size=32, widths=(8, 16), blocks=(1, 1), keypoints=2, width=16, summary="keypoints"))
-    swapped = {}
+    left_right = torch.tensor([[[-0.5, 0.0], [0.5, 0.0]]])
 
-    def fake_readout(features):  # keypoint 0 left and 1 right, or the other way round; same features at both
-        where = torch.tensor([[[-0.5, 0.0], [0.5, 0.0]]]).expand(len(features), -1, -1)
-        where = where.flip(1) if swapped["yes"] else where
-        return net.readout.proj(torch.cat([where, torch.ones(*where.shape[:2], 16)], -1)), where
+    def summaries() -> list[torch.Tensor]:  # keypoint 0 left and 1 right, then swapped; same features at both
+        out = []
+        for where in (left_right, left_right.flip(1)):
+            net.readout.forward = lambda features, where=where: (
+                net.readout.proj(torch.cat([where, torch.ones(1, 2, 16)], -1)), where)
+            with torch.no_grad():
+                out.append(net(torch.rand(1, 3, 32, 32))[0])
+        return out
 
-    net.readout.forward = fake_readout
-    out = []
-    for swapped["yes"] in (False, True):
-        with torch.no_grad():
-            out.append(net(torch.rand(1, 3, 32, 32))[0])
-    assert not torch.allclose(out[0], out[1], atol=1e-3)
+    assert not torch.allclose(*summaries(), atol=1e-3)
     net.config = replace(net.config, summary="mean")
-    with torch.no_grad():
-        means = [None, None]
-        for i, swapped["yes"] in enumerate((False, True)):
-            means[i] = net(torch.rand(1, 3, 32, 32))[0]
-    assert torch.allclose(means[0], means[1], atol=1e-5)
+    assert torch.allclose(*summaries(), atol=1e-5)
 
 
 @pytest.mark.parametrize(("conditioning", "summary"), [("xattn", "mean"), ("adaln", "keypoints")])

@@ -288,10 +288,8 @@ class ABCPolicy(nn.Module):
                                 None if cond.memory is None else cond.memory.repeat_interleave(k, 0))
         error = F.mse_loss(self.velocity(x_t, t_tok, cond), target, reduction="none").mean(-1)
         weight = (~in_prefix & ~batch["action_is_pad"].to(actions.device).repeat_interleave(k, 0)).float()
-        per_sample = (error * weight).sum(1) / weight.sum(1).clamp(min=1.0)
-        if aux is not None:
-            return per_sample.mean() + self.config.aux_action_weight * aux.mean()
-        return per_sample.mean()
+        loss = ((error * weight).sum(1) / weight.sum(1).clamp(min=1.0)).mean()
+        return loss if aux is None else loss + self.config.aux_action_weight * aux.mean()
 
     def aux_loss(self, cond: Conditioning, batch: dict) -> torch.Tensor:
         """(B,) squared error of the chunk regressed from the camera summaries alone, over the steps inside the
