@@ -97,6 +97,9 @@ class Episode:
     subtasks: list[Subtask] = field(default_factory=list)
     t0_ns: int = 0
     extra: dict = field(default_factory=dict)
+    #: (T, E) float64 or None: privileged per-step world state (in simulation, the objects' poses), as LeRobot's
+    #: `observation.environment_state`; a policy never sees it, training may regress it as an auxiliary target
+    environment_state: np.ndarray | None = None
 
     @property
     def num_steps(self) -> int:
@@ -133,6 +136,11 @@ class Episode:
         if self.states.shape[0] != self.actions.shape[0]:
             raise EpisodeError(self.name, f"{self.states.shape[0]} state rows, {self.actions.shape[0]} action rows",
                                path)
+        env = self.environment_state
+        if env is not None and (env.ndim != 2 or env.shape[0] != self.num_steps or not np.isfinite(env).all()):
+            raise EpisodeError(self.name, f"environment state of shape {env.shape}"
+                               f"{'' if np.isfinite(env).all() else ' with non-finite values'}, expected finite "
+                               f"(T = {self.num_steps}, E)", path)
         if self.num_steps == 0:
             raise EpisodeError(self.name, "no steps on the 30 Hz clock", path)
         missing = [r for r in layout.CAMERA_ROLES if r not in self.camera_resolutions]

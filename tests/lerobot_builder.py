@@ -23,6 +23,9 @@ V21_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parq
 V21_VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
 
 
+ENVIRONMENT = "observation.environment_state"
+
+
 def write_mp4(path: Path, frames: np.ndarray, fps: int = 30, codec: str = "libx264") -> None:
     """Encode (T, H, W, 3) RGB frames with constant frame duration 1/fps, pts starting at 0."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -71,6 +74,9 @@ def _features(ep: dict, fps: int, state_key: str, action_key: str, codec: str, v
         state_key: {"dtype": "float32", "shape": [n], "names": [f"s{i}" for i in range(n)]},
         action_key: {"dtype": "float32", "shape": [m], "names": [f"a{i}" for i in range(m)]},
     }
+    if ENVIRONMENT in ep:  # LeRobot's key for the privileged world state (object poses in simulation)
+        e = ep[ENVIRONMENT].shape[1]
+        features[ENVIRONMENT] = {"dtype": "float32", "shape": [e], "names": [f"e{i}" for i in range(e)]}
     for key, frames in ep["frames"].items():
         h, w = frames.shape[1:3]
         features[key] = {
@@ -99,13 +105,15 @@ def _task_indices(episodes: list[dict]) -> dict[str, int]:
 def _data_table(episodes: list[tuple[int, dict]], first_index: int, fps: int, tasks: dict[str, int],
                 state_key: str, action_key: str, fixed_size: bool) -> pa.Table:
     """Rows of the given (episode_index, episode) pairs; `index` is global across the dataset."""
-    cols: dict[str, list] = {k: [] for k in (state_key, action_key, "timestamp", "frame_index",
+    cols: dict[str, list] = {k: [] for k in (state_key, action_key, ENVIRONMENT, "timestamp", "frame_index",
                                              "episode_index", "index", "task_index")}
     index = first_index
     for ep_index, ep in episodes:
         t = len(ep["states"])
         cols[state_key] += list(ep["states"].astype(np.float32))
         cols[action_key] += list(ep["actions"].astype(np.float32))
+        if ENVIRONMENT in ep:
+            cols[ENVIRONMENT] += list(ep[ENVIRONMENT].astype(np.float32))
         cols["timestamp"] += (np.arange(t) / fps).astype(np.float32).tolist()
         cols["frame_index"] += list(range(t))
         cols["episode_index"] += [ep_index] * t
@@ -123,6 +131,7 @@ def _data_table(episodes: list[tuple[int, dict]], first_index: int, fps: int, ta
     return pa.table({
         state_key: vectors(cols[state_key]),
         action_key: vectors(cols[action_key]),
+        **({ENVIRONMENT: vectors(cols[ENVIRONMENT])} if cols[ENVIRONMENT] else {}),
         "timestamp": pa.array(cols["timestamp"], type=pa.float32()),
         **{k: pa.array(cols[k], type=pa.int64())
            for k in ("frame_index", "episode_index", "index", "task_index")},

@@ -77,6 +77,34 @@ def test_cache_episode_has_abcs_layout(tmp_path):
             assert psnr(decoded[role][n], letterbox(image(role, k), 224)) > 30
 
 
+def test_an_environment_state_reaches_the_samples_normalized_and_an_episode_without_one_is_flagged(tmp_path):
+    from dataclasses import replace
+
+    from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef, environment_stats
+
+    ep, _ = make_episode(num_steps=40)
+    world = np.random.default_rng(1).normal(3.0, 2.0, size=(40, 5))
+    with_state = cache.write_episode(replace(ep, environment_state=world), tmp_path / "train" / "episode_e1")
+    without = cache.write_episode(replace(ep, episode_id="e2"), tmp_path / "train" / "episode_e2")
+    assert (with_state / cache.ENVIRONMENT).is_file() and not (without / cache.ENVIRONMENT).exists()
+    assert np.array_equal(cache.CacheEpisode(str(with_state)).environment_state(), world)
+    assert cache.CacheEpisode(str(without)).environment_state() is None
+
+    refs = [EpisodeRef(str(f), "d", i, 40) for f, i in ((with_state, "e1"), (without, "e2"))]
+    stats = environment_stats(refs)
+    assert np.allclose(stats.mean, world.mean(0)) and np.allclose(stats.std, world.std(0))
+    assert environment_stats(refs[1:]) is None
+    norm = compute_norm_stats([cache.CacheEpisode(r.cache_uri).states_actions() for r in refs])
+    data = ChunkDataset(refs, norm, DataConfig(image_size=32, images=False), stats)
+    first, other = data[7], data[40 + 7]
+    assert first["has_environment_state"] and not other["has_environment_state"]
+    assert np.allclose(first["environment_state"].numpy(), (world[7] - world.mean(0)) / world.std(0), atol=1e-5)
+    assert not other["environment_state"].any()
+    assert "environment_state" not in ChunkDataset(refs, norm, DataConfig(image_size=32, images=False))[0]
+    with pytest.raises(EpisodeError, match="environment state of shape"):
+        replace(ep, environment_state=world[:-1]).validate()
+
+
 def test_rewrite_replaces_the_episode_folder(tmp_path):
     ep, _ = make_episode(num_steps=31)
     dest = tmp_path / "train" / "episode_e1"

@@ -95,6 +95,19 @@ def test_round_trip(version, v3_root, v21_root):
         check_frames(ep, source, i)
 
 
+@pytest.mark.parametrize("version", ["v3.0", "v2.1"])
+def test_the_environment_state_is_read_where_the_dataset_has_one(version, v3_root, tmp_path):
+    source = make_episodes()
+    for i, ep in enumerate(source):
+        ep["observation.environment_state"] = np.random.default_rng(i).normal(size=(LENGTHS[i], 6)).astype(np.float32)
+    root = tmp_path / "with-environment"
+    (write_lerobot_v3 if version == "v3.0" else write_lerobot_v21)(root, source)
+    for i, uri in enumerate(lerobot.discover(root)):
+        ep = lerobot.read(uri)
+        np.testing.assert_array_equal(ep.environment_state, source[i]["observation.environment_state"])
+    assert lerobot.read(lerobot.discover(v3_root)[0]).environment_state is None
+
+
 def test_v3_episode_in_second_half_of_shared_file_gets_its_own_frames(v3_root):
     # Episode 1 starts 20 frames into videos/<key>/chunk-000/file-000.mp4; episode 2 opens file-001.
     meta = pq.read_table(v3_root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()

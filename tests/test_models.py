@@ -371,6 +371,16 @@ def test_the_keypoint_summary_says_where_each_keypoint_is():
     assert torch.allclose(*summaries(), atol=1e-5)
 
 
+def bright_squares(b: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(b, 3 cameras, 3, 32, 32) uint8 images of one bright 4×4 square each, and the squares' (x, y) scaled to
+    about [-1.6, 1.6]."""
+    xy = torch.randint(2, 28, (b, 2), generator=g)
+    images = torch.zeros(b, 3, 3, 32, 32, dtype=torch.uint8)
+    for i, (x, y) in enumerate(xy.tolist()):
+        images[i, :, :, y - 2: y + 2, x - 2: x + 2] = 255
+    return images, (xy.float() - 15) / 8
+
+
 @pytest.mark.parametrize(("conditioning", "summary"), [("xattn", "mean"), ("adaln", "keypoints")])
 def test_a_resnet_policy_learns_actions_that_depend_on_where_an_object_is(conditioning, summary):
     """The action is the position of a bright square: only a backbone that locates it can fit the chunks, through
@@ -383,11 +393,8 @@ def test_a_resnet_policy_learns_actions_that_depend_on_where_an_object_is(condit
     g = torch.Generator().manual_seed(3)
 
     def squares(b):
-        xy = torch.randint(2, 28, (b, 2), generator=g)
-        images = torch.zeros(b, 3, 3, 32, 32, dtype=torch.uint8)
-        for i, (x, y) in enumerate(xy.tolist()):
-            images[i, :, :, y - 2: y + 2, x - 2: x + 2] = 255
-        actions = ((xy.float() - 15) / 8)[:, None, :].repeat(1, 8, 7)  # (b, chunk, 14)
+        images, xy = bright_squares(b, g)
+        actions = xy[:, None, :].repeat(1, 8, 7)  # (b, chunk, 14)
         return {**batch(b), "images": images, "state": torch.zeros(b, 14), "actions": actions}
 
     test = squares(32)
@@ -467,3 +474,45 @@ def test_the_auxiliary_action_loss_reaches_the_vision_encoder_from_the_first_ste
         assert policy.eval().loss(data, draws) == micro_policy().eval().loss(data, draws)
     with pytest.raises(ValueError, match="aux_action_weight"):
         PolicyConfig(aux_action_weight=-1.0)
+
+
+def test_the_environment_state_loss_teaches_the_encoder_where_an_object_is():
+    """Regressing the recorded environment state (here the square's position) from the camera summaries: the
+    encoder learns to find the square from that target alone (the actions are zeros and say nothing), and a
+    sample without a recorded state adds nothing to the loss."""
+    torch.manual_seed(0)
+    vision = ResNetConfig(image_size=32, widths=(8, 16), blocks=(1, 1), keypoints=8, width=32, summary="keypoints")
+    policy = ABCPolicy(PolicyConfig(conditioning="adaln", vision=vision, head=HeadConfig(32, 1, 2), text_dim=32,
+                                    chunk=8, max_prefix=3, aux_state_weight=1.0, environment_dim=2)).train()
+    g = torch.Generator().manual_seed(3)
+
+    def squares(b):
+        images, xy = bright_squares(b, g)
+        return {**batch(b), "images": images, "state": torch.zeros(b, 14), "actions": torch.zeros(b, 8, 14),
+                "environment_state": xy, "has_environment_state": torch.ones(b, dtype=torch.bool)}
+
+    test = squares(32)
+
+    def state_error():
+        with torch.no_grad():
+            cond = policy.encode(test["images"], test["state"], test["prompt"])
+            return (policy.aux_state(cond.images) - test["environment_state"]).norm(dim=-1).mean().item()
+
+    spread = (test["environment_state"] - test["environment_state"].mean(0)).norm(dim=-1).mean().item()
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    for _ in range(300):
+        loss = policy.loss(squares(16), policy.draw(16, g))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert state_error() < 0.4 * spread, (state_error(), spread)
+
+    data, draws = squares(4), policy.draw(4, torch.Generator().manual_seed(0))
+    unknown = {**data, "environment_state": torch.randn(4, 2),
+               "has_environment_state": torch.zeros(4, dtype=torch.bool)}
+    without = {k: v for k, v in data.items() if k not in ("environment_state", "has_environment_state")}
+    with torch.no_grad():
+        assert policy.loss(unknown, draws) == policy.loss(without, draws) != policy.loss(data, draws)
+        assert policy.eval().loss(data, draws) == policy.loss(without, draws)  # validation: the flow loss alone
+    with pytest.raises(ValueError, match="environment_dim 0"):
+        ABCPolicy(PolicyConfig(aux_state_weight=1.0))

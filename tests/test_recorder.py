@@ -19,7 +19,8 @@ def test_round_trip(tmp_path):
     folder = recorder.write_episode(
         tmp_path, episode_id="r1", task="wipe", prompt="wipe the table", states=states, actions=actions,
         frames=iter(frames), operator_id="op-3", collected_at=datetime(2026, 3, 1, tzinfo=UTC),
-        subtasks=[Subtask(0, 20, "reach"), Subtask(20, 45, "wipe")], interventions=np.arange(45) > 30)
+        subtasks=[Subtask(0, 20, "reach"), Subtask(20, 45, "wipe")], interventions=np.arange(45) > 30,
+        environment_state=states[:, :5] * 2)
     assert folder == tmp_path / "wipe" / "episode_r1"
     assert detect_format(tmp_path) == "recorder"
     meta = json.loads((folder / "episode.json").read_text())
@@ -33,6 +34,7 @@ def test_round_trip(tmp_path):
     assert np.array_equal(ep.states, states) and np.array_equal(ep.actions, actions)
     assert ep.subtasks == [Subtask(0, 20, "reach"), Subtask(20, 45, "wipe")]
     assert ep.extra["interventions"].sum() == 14
+    assert np.array_equal(ep.environment_state, states[:, :5] * 2)
     decoded = list(ep.frames())
     assert len(decoded) == 45
     for k in (0, 22, 44):

@@ -82,6 +82,15 @@ def test_a_recorded_demo_has_frames_states_actions_and_phases_in_step(tmp_path):
     assert actions[grasp["start_step"], [6, 13]].min() < 0.1  # the left or right gripper is closed while lifting
     # the state is the observation before each action: the arm follows the commands with a lag
     assert np.abs(states[1:, :6] - actions[:-1, :6]).mean() < np.abs(states[:-1, :6] - actions[1:, :6]).mean() + 0.05
+    # the bottle's pose at every step, recorded as the privileged environment state: where the seed put it at the
+    # start, in the bin at the end
+    env = make_env("bottles", 3, render=False, bottles=1)
+    start = env.reset()["environment_state"]
+    env.close()
+    world = np.load(folder / "environment_state.npy")
+    assert world.shape == (len(states), 7) and np.allclose(world[0], start, atol=1e-9)
+    assert np.allclose(np.linalg.norm(world[:, 3:], axis=1), 1) and (world[:, 3] >= 0).all()
+    assert np.linalg.norm(world[-1, :2] - BIN_CENTRE[:2]) < np.linalg.norm(world[0, :2] - BIN_CENTRE[:2]) - 0.05
 
 
 def test_sim_demos_go_through_prepare_data(workspace, tmp_path, prefect_harness):

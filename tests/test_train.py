@@ -29,12 +29,15 @@ MICRO = PolicyConfig(vision=ViTConfig(image_size=32, patch=16, width=32, depth=1
                      text_dim=32, max_prefix=3)
 
 
-def make_cache(root):
-    """Three synthetic episodes re-encoded into training-cache episodes under `root`, and their norm stats."""
+def make_cache(root, environment: bool = False):
+    """Three synthetic episodes re-encoded into training-cache episodes under `root`, and their norm stats; with
+    `environment`, each records a 3-wide environment state."""
     folders = synthetic.write_dataset(root / "raw", episodes=3, seconds=1.2, size=(64, 48), seed=4)
     refs = []
     for i, folder in enumerate(folders):
         episode = recorder.read(source_uri(folder))
+        if environment:
+            episode = replace(episode, environment_state=episode.states[:, :3] + i)
         dest = write_episode(episode, root / "cache" / "train" / f"episode_{episode.episode_id}", image_size=32)
         refs.append(EpisodeRef(str(dest), "synth" if i < 2 else "other", episode.episode_id, episode.num_steps,
                                episode.prompt, episode.operator_id, tuple((s.start_step, s.end_step, s.label)
@@ -211,15 +214,15 @@ def test_mixture_weights_decide_what_is_trained_on(cache):
 def test_keyframe_weight_draws_the_steps_where_the_motion_changes_more_often(cache):
     from abc_core.data.dataset import DataConfig
     from abc_core.data.norm import NormStats
-    from abc_core.train.loop import BatchStream, datasets, keyframe_weights
+    from abc_core.train.loop import BatchStream, datasets, sample_weights
 
     refs, norm = cache
     data, sizes, w = datasets(refs, NormStats.load(norm), DataConfig(image_size=32), None)
-    assert keyframe_weights(data.datasets, 0.0) is None
+    assert sample_weights(data.datasets, TrainConfig()) is None
     scores = np.concatenate([p.keyframe_scores() for p in data.datasets])
     top = scores > np.quantile(scores, 0.8)
     for weight in (0.0, 10.0):
-        weights = keyframe_weights(data.datasets, weight)
+        weights = sample_weights(data.datasets, TrainConfig(keyframe_weight=weight))
         stream = iter(BatchStream(sizes, w, 100, 0, seed=0, rank=0, world=1, sample_weights=weights))
         picks = np.array([index for _ in range(100) for _, index in next(stream)])
         # each part is as likely as before; within it, a step as likely as its weight says
@@ -228,3 +231,31 @@ def test_keyframe_weight_draws_the_steps_where_the_motion_changes_more_often(cac
         expected = per_step[top].sum()
         assert abs(top[picks].mean() - expected) < 0.03
         assert expected == pytest.approx(top.mean()) if weight == 0 else expected > 1.2 * top.mean()
+
+
+def test_start_weight_draws_the_first_steps_of_each_episode_as_often_as_all_the_rest(cache):
+    from abc_core.data.dataset import DataConfig
+    from abc_core.data.norm import NormStats
+    from abc_core.train.loop import BatchStream, datasets, sample_weights
+
+    refs, norm = cache
+    data, sizes, w = datasets(refs, NormStats.load(norm), DataConfig(image_size=32), None)
+    first = np.concatenate([p.start_scores(5) for p in data.datasets]) > 0
+    assert first.sum() == 5 * len(refs) and first.mean() < 0.5
+    weights = sample_weights(data.datasets, TrainConfig(start_weight=1.0, start_steps=5))
+    stream = iter(BatchStream(sizes, w, 100, 0, seed=0, rank=0, world=1, sample_weights=weights))
+    picks = np.array([index for _ in range(100) for _, index in next(stream)])
+    # weight 1 + 1/f on a share f of the steps: (1 + f) / 2 of the draws, about half when f is small
+    assert abs(first[picks].mean() - (1 + first.mean()) / 2) < 0.03
+
+
+def test_aux_state_weight_trains_on_the_environment_state_the_data_recorded(tmp_path, cache):
+    with_state = make_cache(tmp_path / "data", environment=True)
+    policy = replace(MICRO, aux_state_weight=1.0)
+    train(replace(job(tmp_path, with_state, steps=2, checkpoint_every=1, keep_best=2), policy=policy), progress=False)
+    trained = load_checkpoint(tmp_path / "run" / "checkpoints" / "step_0000002", weights="trained")
+    assert trained.policy.config.environment_dim == 3
+    head = [weights(tmp_path / "run", step)["aux_state.2.weight"] for step in (1, 2)]
+    assert head[0].shape == (3, 32) and not torch.equal(*head)  # the auxiliary head learns
+    with pytest.raises(ValueError, match="none of the 3 training episodes has one"):
+        train(replace(job(tmp_path, cache, name="other", steps=2), policy=policy), progress=False)

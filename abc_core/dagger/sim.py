@@ -121,7 +121,7 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
                     action = runner.act(obs)
             teleop = machine.executed(action)
             t0 = time.perf_counter()
-            recorder.add(obs["images"], obs["state"], action, teleop)
+            recorder.add(obs["images"], obs["state"], action, teleop, obs["environment_state"])
             recording += time.perf_counter() - t0
             labels.append(label if teleop else "")
             obs, info = env.step(action)

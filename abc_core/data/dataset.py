@@ -17,7 +17,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from abc_core import layout
 from abc_core.data.augment import AugmentConfig, augment_views
-from abc_core.data.norm import NormStats
+from abc_core.data.norm import NormStats, Stats, column_stats
 from abc_core.video.cache import CacheEpisode
 from abc_core.video.reader import POOL
 
@@ -69,17 +69,36 @@ class DataConfig:
             raise ValueError(f"chunk {self.chunk} and image_size {self.image_size} must be >= 1 and >= 8")
 
 
+def environment_stats(episodes: Sequence[EpisodeRef]) -> Stats | None:
+    """Normalization stats of the episodes' recorded environment state, None where none has one; an episode whose
+    width differs from the others' is an error that names it."""
+    arrays = {e.cache_uri: CacheEpisode(e.cache_uri).environment_state() for e in episodes}
+    found = {uri: a for uri, a in arrays.items() if a is not None}
+    if not found:
+        return None
+    width = next(iter(found.values())).shape[1]
+    for e in episodes:
+        if e.cache_uri in found and found[e.cache_uri].shape[1] != width:
+            raise ValueError(f"episode {e.episode_id} ({e.cache_uri}): environment state {found[e.cache_uri].shape[1]}"
+                             f" wide, expected {width} like the other episodes")
+    return column_stats(found.values())[0]
+
+
 @dataclass
 class ChunkDataset(Dataset):
     episodes: Sequence[EpisodeRef]
     norm: NormStats
     config: DataConfig = field(default_factory=DataConfig)
+    #: given, each sample carries its step's environment state normalized with these stats (zeros, and
+    #: `has_environment_state` False, in an episode that recorded none): an auxiliary training target
+    environment: Stats | None = None
 
     def __post_init__(self):
         if not self.episodes:
             raise ValueError("no episodes selected")
         self._starts = np.concatenate([[0], np.cumsum([e.steps for e in self.episodes])]).tolist()
         self._arrays: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._environment: OrderedDict[str, np.ndarray | None] = OrderedDict()
         whole = {e.cache_uri: e.num_steps for e in self.episodes}  # windows of one episode share its frames
         #: what keeping every frame of the selected episodes at the model's size takes
         self.frame_bytes = sum(whole.values()) * len(layout.CAMERA_ROLES) * self.config.image_size ** 2 * 3
@@ -96,13 +115,7 @@ class ChunkDataset(Dataset):
         return self.episodes[e], self.episodes[e].start + index - self._starts[e]
 
     def _states_actions(self, ep: EpisodeRef) -> np.ndarray:
-        sa = self._arrays.get(ep.cache_uri)
-        if sa is None:
-            sa = self._arrays[ep.cache_uri] = CacheEpisode(ep.cache_uri).states_actions()
-            if len(self._arrays) > 256:
-                self._arrays.popitem(last=False)
-        self._arrays.move_to_end(ep.cache_uri)
-        return sa
+        return _recent(self._arrays, ep.cache_uri, lambda: CacheEpisode(ep.cache_uri).states_actions())
 
     def __getitem__(self, index: int) -> dict:
         return self.sample(int(index), epoch=0)
@@ -127,7 +140,18 @@ class ChunkDataset(Dataset):
             "dataset": ep.dataset,
             "episode_id": ep.episode_id,
             "step": k,
+            **(self._environment_at(ep, k) if self.environment is not None else {}),
         }
+
+    def _environment_at(self, ep: EpisodeRef, k: int) -> dict:
+        env = _recent(self._environment, ep.cache_uri, lambda: CacheEpisode(ep.cache_uri).environment_state())
+        width = len(self.environment.mean)
+        if env is not None and env.shape[1] != width:
+            raise ValueError(f"episode {ep.episode_id} ({ep.cache_uri}): environment state {env.shape[1]} wide, "
+                             f"expected {width}")
+        row = np.zeros(width) if env is None else self.environment.normalize(env[k])
+        return {"environment_state": torch.from_numpy(row.astype(np.float32)),
+                "has_environment_state": torch.tensor(env is not None)}
 
     def keyframe_scores(self, horizon: int = KEYFRAME_HORIZON) -> np.ndarray:
         """(len(self),): how much each sample's next `horizon` actions change from its last `horizon`, in normalized
@@ -143,6 +167,11 @@ class ChunkDataset(Dataset):
             ahead, behind = a[np.minimum(k + horizon, end - 1)], a[np.maximum(k - horizon, 0)]
             scores.append(np.linalg.norm(ahead - 2 * a[np.minimum(k, end - 1)] + behind, axis=1))
         return np.concatenate(scores)
+
+    def start_scores(self, steps: int) -> np.ndarray:
+        """(len(self),): 1 for the samples in the first `steps` of their episode (window), else 0. Where the arms
+        still rest at home, only the images say where to go: a few frames in every long episode."""
+        return np.concatenate([(np.arange(ep.steps) < steps).astype(np.float64) for ep in self.episodes])
 
     def _decoded(self, uri: str, steps: Sequence[int]) -> dict[str, np.ndarray]:
         """Per camera role, (N, S, S, 3) frames at `steps`, at the model's size."""
@@ -165,6 +194,16 @@ class ChunkDataset(Dataset):
             views = augment_views(views, np.random.default_rng([self.config.seed, epoch, index]), self.config.augment)
         images = np.stack([views[r] for r in layout.CAMERA_ROLES]).transpose(0, 3, 1, 2)  # (3 cams, C, H, W)
         return {"images": torch.from_numpy(np.ascontiguousarray(images))}
+
+
+def _recent(store: OrderedDict, key: str, load, keep: int = 256):
+    """`store[key]`, loaded on a miss; the `keep` most recently used entries stay."""
+    if key not in store:
+        store[key] = load()
+        if len(store) > keep:
+            store.popitem(last=False)
+    store.move_to_end(key)
+    return store[key]
 
 
 def make_loader(dataset: Dataset, *, batch_size: int, sampler=None, workers: int = 0, **kwargs) -> DataLoader:

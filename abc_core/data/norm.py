@@ -71,22 +71,28 @@ class NormStats:
                    d.get("num_steps", 0))
 
 
-def compute_norm_stats(episodes: Iterable[np.ndarray], seed: int = 0) -> NormStats:
-    """Stats over (T, 28) state-action arrays: exact mean/std from running sums, quantiles from a bounded sample."""
+def column_stats(arrays: Iterable[np.ndarray], seed: int = 0) -> tuple[Stats, int, int]:
+    """(Stats, arrays, rows) of the columns of (T, D) arrays: exact mean/std from running sums, quantiles from a
+    bounded sample of each array's rows."""
     rng = np.random.default_rng(seed)
     n, total, total_sq, samples, count = 0, 0.0, 0.0, [], 0
-    for sa in episodes:
-        n += len(sa)
+    for a in arrays:
+        n += len(a)
         count += 1
-        total = total + sa.sum(axis=0)
-        total_sq = total_sq + np.square(sa).sum(axis=0)
-        keep = sa if len(sa) <= QUANTILE_ROWS else sa[np.sort(rng.choice(len(sa), QUANTILE_ROWS, replace=False))]
-        samples.append(keep)
+        total = total + a.sum(axis=0)
+        total_sq = total_sq + np.square(a).sum(axis=0)
+        samples.append(a if len(a) <= QUANTILE_ROWS else a[np.sort(rng.choice(len(a), QUANTILE_ROWS, replace=False))])
     if n == 0:
         raise ValueError("no steps to compute normalization statistics from")
     mean = total / n
     std = np.sqrt(np.maximum(total_sq / n - np.square(mean), 0.0))
     q01, q99 = np.quantile(np.concatenate(samples), [0.01, 0.99], axis=0)
+    return Stats(mean, std, q01, q99), count, n
+
+
+def compute_norm_stats(episodes: Iterable[np.ndarray], seed: int = 0) -> NormStats:
+    """Stats over (T, 28) state-action arrays (see `column_stats`)."""
+    s, count, n = column_stats(episodes, seed)
     d = layout.DIM
-    return NormStats(Stats(mean[:d], std[:d], q01[:d], q99[:d]), Stats(mean[d:], std[d:], q01[d:], q99[d:]),
-                     count, n)
+    return NormStats(Stats(s.mean[:d], s.std[:d], s.q01[:d], s.q99[:d]),
+                     Stats(s.mean[d:], s.std[d:], s.q01[d:], s.q99[d:]), count, n)

@@ -64,6 +64,8 @@ class LeRobotMapping:
     state_key: str = "observation.state"
     #: Feature key of the action vector.
     action_key: str = "action"
+    #: Feature key of the privileged world state (e.g. object poses in simulation), read where the dataset has it.
+    environment_key: str = "observation.environment_state"
     #: For each of our 14 slots (left joints 1-6, left gripper, right joints 1-6, right gripper), the position
     #: in the source state vector it is taken from.
     state_indices: Sequence[int] = tuple(range(layout.DIM))
@@ -77,7 +79,7 @@ class LeRobotMapping:
     gripper_range: Sequence[float] | None = None
 
     def __post_init__(self) -> None:
-        for name in ("state_key", "action_key"):
+        for name in ("state_key", "action_key", "environment_key"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise ValueError(f"LeRobotMapping.{name} must be a non-empty feature key, "
                                  f"got {getattr(self, name)!r}")
@@ -315,12 +317,18 @@ def _read(ds: _Dataset, index: int, mapping: LeRobotMapping, uri: str) -> Episod
     data_path = ds.data_file(index, meta)
     if problem := unreadable(data_path, f"data file {data_path.relative_to(ds.root)}"):
         raise _Bad(problem, data_path)
-    table = _episode_rows(data_path, index, [mapping.state_key, mapping.action_key])
+    has_environment = mapping.environment_key in ds.info["features"]
+    table = _episode_rows(data_path, index, [mapping.state_key, mapping.action_key]
+                          + ([mapping.environment_key] if has_environment else []))
     if table.num_rows != length:
         raise _Bad(f"{table.num_rows} data rows for episode {index}, its metadata says length {length}",
                    data_path)
     states = _vectors(table, mapping.state_key, state_width, data_path)[:, mapping.state_indices]
     actions = _vectors(table, mapping.action_key, action_width, data_path)[:, mapping.action_indices]
+    environment = None
+    if has_environment:
+        width = _vector_width(ds, mapping.environment_key, "environment state", (0,))
+        environment = _vectors(table, mapping.environment_key, width, data_path)
     if mapping.gripper_range is not None:
         lo, hi = mapping.gripper_range
         grippers = list(layout.GRIPPER_INDICES)
@@ -359,6 +367,7 @@ def _read(ds: _Dataset, index: int, mapping: LeRobotMapping, uri: str) -> Episod
         source_format="lerobot",
         t0_ns=0,
         extra={"lerobot_version": ds.version, "fps": fps, "camera_keys": dict(cameras)},
+        environment_state=environment,
     )
 
 

@@ -8,6 +8,7 @@ One folder per episode, plain files any tool can open:
         actions.npy         float64 (T, 14): absolute joint targets, same layout
         top.mp4 left.mp4 right.mp4   one H.264 frame per step, 30 fps, in step order
         interventions.npy   optional bool (T,): True where a teleoperator was in control (DAgger)
+        environment_state.npy  optional float64 (T, E): privileged world state, in simulation the objects' poses
 """
 
 from __future__ import annotations
@@ -122,13 +123,14 @@ def _episode(folder: Path, meta: dict, name: str, uri: str) -> Episode:
     extra = dict(meta.get("extra", {}))
     if (folder / "interventions.npy").is_file():
         extra["interventions"] = np.load(folder / "interventions.npy").astype(bool)
+    environment = load("environment_state.npy") if (folder / "environment_state.npy").is_file() else None
     return Episode(
         episode_id=str(meta["episode_id"]), task=meta["task"], prompt=meta.get("prompt") or meta["task"],
         states=states, actions=actions, frames=frames, camera_resolutions=resolutions,
         source_uri=uri, source_format="recorder", operator_id=meta.get("operator_id"),
         collected_at=datetime.fromisoformat(meta["collected_at"]) if meta.get("collected_at") else None,
         subtasks=[Subtask(int(s["start_step"]), int(s["end_step"]), s["label"]) for s in meta.get("subtasks", [])],
-        t0_ns=int(meta.get("t0_ns", 0)), extra=extra,
+        t0_ns=int(meta.get("t0_ns", 0)), extra=extra, environment_state=environment,
     ).validate()
 
 
@@ -154,17 +156,21 @@ class EpisodeRecorder:
         self.states: list[np.ndarray] = []
         self.actions: list[np.ndarray] = []
         self.interventions: list[bool] = []
+        self.environment: list[np.ndarray] = []
 
     def __len__(self) -> int:
         return len(self.states)
 
-    def add(self, frames: Frames, state: np.ndarray, action: np.ndarray, intervention: bool = False) -> None:
+    def add(self, frames: Frames, state: np.ndarray, action: np.ndarray, intervention: bool = False,
+            environment_state: np.ndarray | None = None) -> None:
         for role, writer in self._writers.items():
             writer.write(frames[role])
             self._sizes.setdefault(role, [frames[role].shape[1], frames[role].shape[0]])
         self.states.append(np.asarray(state, dtype=np.float64))
         self.actions.append(np.asarray(action, dtype=np.float64))
         self.interventions.append(bool(intervention))
+        if environment_state is not None:
+            self.environment.append(np.asarray(environment_state, dtype=np.float64))
 
     def finish(self, *, prompt: str | None = None, operator_id: str | None = None,
                collected_at: datetime | None = None, subtasks: Iterable[Subtask] = (), t0_ns: int = 0,
@@ -176,6 +182,11 @@ class EpisodeRecorder:
         np.save(self.tmp / "actions.npy", np.stack(self.actions))
         if with_interventions:
             np.save(self.tmp / "interventions.npy", np.array(self.interventions, dtype=bool))
+        if self.environment:
+            if len(self.environment) != len(self):
+                raise ValueError(f"{episode_name(self.episode_id)}: environment state at {len(self.environment)} "
+                                 f"of {len(self)} steps, expected every step or none")
+            np.save(self.tmp / "environment_state.npy", np.stack(self.environment))
         meta = {
             "format": FORMAT, "version": VERSION, "episode_id": self.episode_id, "task": self.task,
             "prompt": prompt or self.task, "operator_id": operator_id,
@@ -215,6 +226,7 @@ def write_episode(
     actions: np.ndarray,
     frames: Iterable[Frames],
     interventions: np.ndarray | None = None,
+    environment_state: np.ndarray | None = None,
     encoder: EncoderSettings = EncoderSettings(crf=20, threads=1),
     **meta,
 ) -> Path:
@@ -224,7 +236,8 @@ def write_episode(
         count = 0
         for count, frame in enumerate(frames, 1):
             if count <= len(states):
-                recorder.add(frame, states[count - 1], actions[count - 1], flags[count - 1])
+                recorder.add(frame, states[count - 1], actions[count - 1], flags[count - 1],
+                             None if environment_state is None else environment_state[count - 1])
         if count != len(states):
             raise ValueError(f"{episode_name(episode_id)}: {count} video frames, {len(states)} state rows")
         return recorder.finish(with_interventions=interventions is not None, **meta)

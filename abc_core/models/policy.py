@@ -48,6 +48,11 @@ class PolicyConfig:
     #: weight of an auxiliary loss in training: the action chunk regressed from the camera summaries alone (no
     #: proprio, no prompt), which hands the vision encoder a direct gradient towards what decides the actions; 0: none
     aux_action_weight: float = 0.0
+    #: weight of an auxiliary loss in training: the step's recorded environment state (in simulation, where the
+    #: objects are) regressed from the camera summaries alone, where the data has one; a supervised signal that
+    #: teaches the encoder to find the objects long before the action loss does (README: learning); 0: none
+    aux_state_weight: float = 0.0
+    environment_dim: int = 0  #: width of that environment state; 0: the training loop sets it from the data
     vision_weights: str | None = None  #: DINOv3 or CLIP weights file the vision encoder starts from
     text_weights: str | None = None  #: a CLIP folder (weights, vocab.json, merges.txt); None: the built-in encoder
     text_dims: tuple[int, int, int, int] | None = None  #: CLIP text (vocab, width, depth, context), once loaded
@@ -61,8 +66,9 @@ class PolicyConfig:
             raise ValueError(f"time_alpha {self.time_alpha}: expected > 0")
         if self.flow_draws < 1:
             raise ValueError(f"flow_draws {self.flow_draws}: expected >= 1")
-        if self.aux_action_weight < 0:
-            raise ValueError(f"aux_action_weight {self.aux_action_weight}: expected >= 0")
+        if self.aux_action_weight < 0 or self.aux_state_weight < 0:
+            raise ValueError(f"aux_action_weight {self.aux_action_weight}, aux_state_weight {self.aux_state_weight}:"
+                             " expected >= 0")
         if self.vision_weights and self.vision.kind != "vit":
             raise ValueError(f"vision_weights {self.vision_weights}: pretrained weights are for a ViT backbone, "
                              f"not {self.vision.kind}")
@@ -172,6 +178,9 @@ class ABCPolicy(nn.Module):
     def __init__(self, config: PolicyConfig, vision: nn.Module | None = None, text: nn.Module | None = None):
         super().__init__()
         c = self.config = config
+        if c.aux_state_weight and c.environment_dim < 1:
+            raise ValueError(f"aux_state_weight {c.aux_state_weight} with environment_dim {c.environment_dim}: "
+                             "expected the width of the data's environment state")
         d = c.head.width
         self.vision = vision or vision_encoder(c.vision)
         self.text = text or BuiltinText(out_dim=c.text_dim)
@@ -190,6 +199,9 @@ class ABCPolicy(nn.Module):
         if c.aux_action_weight:
             self.aux = nn.Sequential(nn.Linear(c.cameras * self.vision.summary_width, d), nn.SiLU(),
                                      nn.Linear(d, c.chunk * c.action_dim))
+        if c.aux_state_weight:
+            self.aux_state = nn.Sequential(nn.Linear(c.cameras * self.vision.summary_width, d), nn.SiLU(),
+                                           nn.Linear(d, c.environment_dim))
         self.head = ActionHead(c.head, c.action_dim, c.chunk, cross=c.conditioning != "adaln")
         self._prompt_cache: dict[str, torch.Tensor] = {}
 
@@ -282,14 +294,31 @@ class ABCPolicy(nn.Module):
         cond = self.encode(batch["images"], batch["state"], prompts, draws.drop_proprio.to(actions.device))
         x_t, t_tok, target, in_prefix = self.flow_inputs(actions, draws)
         k = draws.t.shape[1]
-        aux = self.aux_loss(cond, batch) if self.training and self.config.aux_action_weight else None
+        aux = self.aux_terms(cond, batch) if self.training else None
         if k > 1:
             cond = Conditioning(cond.vector.repeat_interleave(k, 0),
                                 None if cond.memory is None else cond.memory.repeat_interleave(k, 0))
         error = F.mse_loss(self.velocity(x_t, t_tok, cond), target, reduction="none").mean(-1)
         weight = (~in_prefix & ~batch["action_is_pad"].to(actions.device).repeat_interleave(k, 0)).float()
         loss = ((error * weight).sum(1) / weight.sum(1).clamp(min=1.0)).mean()
-        return loss if aux is None else loss + self.config.aux_action_weight * aux.mean()
+        return loss if aux is None else loss + aux
+
+    def aux_terms(self, cond: Conditioning, batch: dict) -> torch.Tensor | None:
+        """The weighted auxiliary losses of a training batch (None: none configured)."""
+        c, terms = self.config, []
+        if c.aux_action_weight:
+            terms.append(c.aux_action_weight * self.aux_loss(cond, batch).mean())
+        if c.aux_state_weight and "environment_state" in batch:
+            terms.append(c.aux_state_weight * self.aux_state_loss(cond, batch))
+        return sum(terms) if terms else None
+
+    def aux_state_loss(self, cond: Conditioning, batch: dict) -> torch.Tensor:
+        """Squared error of the environment state regressed from the camera summaries, over the samples that have
+        one (normalized units)."""
+        target = batch["environment_state"].to(cond.images.device)
+        has = batch["has_environment_state"].to(cond.images.device).float()
+        error = F.mse_loss(self.aux_state(cond.images), target, reduction="none").mean(-1)
+        return (error * has).sum() / has.sum().clamp(min=1.0)
 
     def aux_loss(self, cond: Conditioning, batch: dict) -> torch.Tensor:
         """(B,) squared error of the chunk regressed from the camera summaries alone, over the steps inside the

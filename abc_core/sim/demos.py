@@ -70,7 +70,7 @@ def record_demo(spec: DemoSpec, out: Path) -> tuple[Path, StepInfo]:
         with EpisodeRecorder(out, spec.episode_id, spec.task) as recorder:
             for step in run_expert(env, spec.style, spec.seed):
                 obs, action, label, info = step
-                recorder.add(obs["images"], obs["state"], action)
+                recorder.add(obs["images"], obs["state"], action, environment_state=obs["environment_state"])
                 labels.append(label)
             rubric = info.rubric
             folder = recorder.finish(

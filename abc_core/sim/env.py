@@ -30,7 +30,8 @@ class StepInfo:
 
 
 class SimEnv:
-    """One task on one station. Observations are `{"images": {"top", "left", "right"}, "state": (14,)}`;
+    """One task on one station. Observations are `{"images": {"top", "left", "right"}, "state": (14,),
+    "environment_state": (7 × objects,)}` (the objects' poses: privileged, for recording as training targets);
     with `render=False` the images are left out (physics-only rollouts, e.g. for the experts' statistics)."""
 
     def __init__(self, task: SimTask, seed: int = 0, config: StationConfig = StationConfig(), render: bool = True):
@@ -46,7 +47,8 @@ class SimEnv:
         return self.observation()
 
     def observation(self) -> dict:
-        return {"images": self.station.render() if self.render else {}, "state": self.station.state()}
+        return {"images": self.station.render() if self.render else {}, "state": self.station.state(),
+                "environment_state": self.station.environment_state()}
 
     def step(self, action14: np.ndarray) -> tuple[dict, StepInfo]:
         info = self.advance(action14)

@@ -203,6 +203,17 @@ class Station:
         grip = q[self._finger_qpos] / GRIPPER_STROKE
         return np.r_[q[self._arm_qpos[:6]], grip[0], q[self._arm_qpos[6:]], grip[1]]
 
+    def environment_state(self) -> np.ndarray:
+        """(7 × free objects,): every free-floating object's position and unit quaternion (w ≥ 0: q and −q are one
+        rotation), in model order. Privileged: a real robot does not observe it; the data may record it as LeRobot
+        records `observation.environment_state`, for training targets only."""
+        parts = []
+        for j in np.flatnonzero(self.model.jnt_type == mujoco.mjtJoint.mjJNT_FREE):
+            adr = self.model.jnt_qposadr[j]
+            pos, quat = self.data.qpos[adr: adr + 3], self.data.qpos[adr + 3: adr + 7]
+            parts += [pos, quat * (1.0 if quat[0] >= 0 else -1.0)]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
     def site_pose(self, site: str) -> tuple[np.ndarray, np.ndarray]:
         """World position and 3×3 rotation of a site (e.g. tcp_left)."""
         s = self.data.site(site)

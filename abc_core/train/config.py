@@ -73,6 +73,11 @@ class TrainConfig:
                                           "more often: each in proportion to 1 + this × its keyframe score (the "
                                           "change between the actions before and after it) over the mean; 0: "
                                           "uniform")
+    start_weight: float = setting(0.0, "draw the first start_steps of every episode more often: in proportion to "
+                                       "1 + this over their share of the data (1: about half the samples come "
+                                       "from there in 280-step episodes); where the arms still rest at home only "
+                                       "the images say where to go; 0: no extra weight")
+    start_steps: int = setting(40, "how many of each episode's first steps start_weight draws more often")
     seed: int = setting(0, "seed of the data order and every random draw")
     device: str = setting("auto", "auto (CUDA when available), cpu, cuda, cuda:N")
 
@@ -91,8 +96,11 @@ class TrainConfig:
             raise ValueError("loader_workers and warmup_steps must be >= 0")
         if self.ema_decay is not None and not 0 < self.ema_decay < 1:
             raise ValueError(f"ema_decay {self.ema_decay}: expected between 0 and 1 (or none)")
-        if self.keyframe_weight < 0:
-            raise ValueError(f"keyframe_weight {self.keyframe_weight}: expected >= 0")
+        if self.keyframe_weight < 0 or self.start_weight < 0:
+            raise ValueError(f"keyframe_weight {self.keyframe_weight}, start_weight {self.start_weight}: expected "
+                             ">= 0")
+        if self.start_steps < 1:
+            raise ValueError(f"start_steps {self.start_steps}: expected >= 1")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads {self.threads}: expected >= 1")
         object.__setattr__(self, "betas", tuple(self.betas))  # JSON and Prefect hand it over as a list

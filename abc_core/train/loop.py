@@ -33,9 +33,9 @@ from tqdm import tqdm
 
 from abc_core import layout
 from abc_core.data.augment import AugmentConfig
-from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef
+from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef, environment_stats
 from abc_core.data.mixture import MixtureSampler, normalize_weights
-from abc_core.data.norm import STD_FLOOR, NormStats
+from abc_core.data.norm import STD_FLOOR, NormStats, Stats
 from abc_core.models.policy import ABCPolicy, build_policy
 from abc_core.plots import pyplot, save_png
 from abc_core.train.checkpoint import EMA_WEIGHTS, latest, load_checkpoint, save_checkpoint, step_dir
@@ -183,12 +183,12 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
-def datasets(episodes: list[EpisodeRef], norm: NormStats, config: DataConfig,
-             mixture: dict[str, float] | None) -> tuple[Mixture, list[int], list[float]]:
+def datasets(episodes: list[EpisodeRef], norm: NormStats, config: DataConfig, mixture: dict[str, float] | None,
+             environment: Stats | None = None) -> tuple[Mixture, list[int], list[float]]:
     """The training set as one dataset per mixture part (by default each source dataset is one), with the
     mixture's weights (default: by steps)."""
     names = sorted({e.mixture_part for e in episodes})
-    parts = [ChunkDataset([e for e in episodes if e.mixture_part == n], norm, config) for n in names]
+    parts = [ChunkDataset([e for e in episodes if e.mixture_part == n], norm, config, environment) for n in names]
     sizes = [len(p) for p in parts]
     if mixture:
         unknown = set(mixture) - set(names)
@@ -200,13 +200,25 @@ def datasets(episodes: list[EpisodeRef], norm: NormStats, config: DataConfig,
     return Mixture(parts), sizes, [w[n] for n in names]
 
 
-def keyframe_weights(parts: list[ChunkDataset], weight: float) -> list[np.ndarray] | None:
-    """Per part, each sample's chance of being drawn relative to the others: 1 + weight · its keyframe score over
-    the part's mean score (None when weight is 0: uniform)."""
-    if not weight:
+def sample_weights(parts: list[ChunkDataset], cfg: TrainConfig) -> list[np.ndarray] | None:
+    """Per part, each sample's chance of being drawn relative to the others: 1 + keyframe_weight · its keyframe
+    score over the part's mean score + start_weight · (1 in the first start_steps of its episode window) over that
+    indicator's mean (None when both weights are 0: uniform)."""
+    if not cfg.keyframe_weight and not cfg.start_weight:
         return None
-    scores = [p.keyframe_scores() for p in parts]
-    return [1 + weight * s / max(float(s.mean()), 1e-9) for s in scores]
+
+    def relative(scores: np.ndarray) -> np.ndarray:
+        return scores / max(float(scores.mean()), 1e-9)
+
+    out = []
+    for p in parts:
+        w = np.ones(len(p))
+        if cfg.keyframe_weight:
+            w += cfg.keyframe_weight * relative(p.keyframe_scores())
+        if cfg.start_weight:
+            w += cfg.start_weight * relative(p.start_scores(cfg.start_steps))
+        out.append(w)
+    return out
 
 
 @torch.no_grad()
@@ -315,6 +327,24 @@ class Trainer:
         if cfg.compile:
             self.model = torch.compile(self.model)
 
+    def _environment_targets(self) -> Stats | None:
+        """With aux_state_weight, the stats the training episodes' environment state is normalized with; the job's
+        policy gets that state's width. An error where no training episode recorded one."""
+        job = self.job
+        if not job.policy.aux_state_weight:
+            return None
+        stats = environment_stats(job.train_episodes)
+        if stats is None:
+            raise ValueError(f"{job.run_id}: aux_state_weight {job.policy.aux_state_weight} needs episodes recorded "
+                             f"with an environment state; none of the {len(job.train_episodes)} training episodes "
+                             "has one (set aux_state_weight 0)")
+        dim = len(stats.mean)
+        if job.policy.environment_dim not in (0, dim):
+            raise ValueError(f"{job.run_id}: environment_dim {job.policy.environment_dim}, the data's environment "
+                             f"state is {dim} wide")
+        self.job = job = replace(job, policy=replace(job.policy, environment_dim=dim))
+        return stats
+
     @property
     def evaluated(self) -> ABCPolicy:
         """The weights evaluation uses: the moving average where the run keeps one."""
@@ -343,6 +373,8 @@ class Trainer:
         if self.main:
             for stale in remove_stale_temps([self.run_dir / "checkpoints"]):
                 log.info("removed %s, left by an interrupted checkpoint write", stale)
+        environment = self._environment_targets()
+        job = self.job  # with the environment state's width, where the auxiliary target needs it
         self._build()
         norm = NormStats.load(Path(job.norm_stats))
         idle = [layout.JOINT_NAMES[i] for i in np.flatnonzero(norm.actions.near_constant)]
@@ -354,13 +386,13 @@ class Trainer:
         size = self.policy.config.vision.image_size
         train_set, sizes, weights = datasets(job.train_episodes, norm, DataConfig(
             image_size=size, augment=augmentation(cfg), seed=cfg.seed,
-            frame_memory_gb=cfg.frame_memory_gb), job.mixture)
+            frame_memory_gb=cfg.frame_memory_gb), job.mixture, environment)
         val_set = ChunkDataset(job.val_episodes or job.train_episodes[:1], norm, DataConfig(
-            image_size=size, frame_memory_gb=cfg.frame_memory_gb))
+            image_size=size, frame_memory_gb=cfg.frame_memory_gb), environment)
         applied["frames_in_memory_gb"] = round(sum(p.frame_bytes for p in [*train_set.datasets, val_set]
                                                    if p.keeps_frames) / 2 ** 30, 3)
         stream = BatchStream(sizes, weights, self.micro_batch, self.position, cfg.seed, self.rank, self.world,
-                             keyframe_weights(train_set.datasets, cfg.keyframe_weight))
+                             sample_weights(train_set.datasets, cfg))
         extra = {"persistent_workers": True, "multiprocessing_context": "forkserver"} if cfg.loader_workers else {}
         batches = iter(DataLoader(train_set, batch_sampler=stream, num_workers=cfg.loader_workers, **extra))
         if self.main:  # the run folder says what it trains on: a DAgger round continues from it

@@ -1,6 +1,8 @@
 """The ABC training cache: per dataset `norm_stats.json` and `<split>/episode_<id>/` holding `states_actions.bin`
-(float64 (T, 28): 14 state then 14 action columns), the stacked camera MP4 and `episode_metadata.json`.
-Episodes are encoded into a local folder; a cache on S3 receives the finished folder."""
+(float64 (T, 28): 14 state then 14 action columns), the stacked camera MP4 and `episode_metadata.json`; ours
+add `environment_state.bin` (float64 (T, E), E in the metadata) where the source recorded a privileged world
+state (ABC's loaders never open it). Episodes are encoded into a local folder; a cache on S3 receives the
+finished folder."""
 
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ from abc_core.video.storage import join_uri, open_source, read_bytes, upload_fol
 STATES_ACTIONS = "states_actions.bin"
 VIDEO = "combined_camera-images-rgb.mp4"
 METADATA = "episode_metadata.json"
+ENVIRONMENT = "environment_state.bin"
 NORM_STATS = "norm_stats.json"
 
 
@@ -62,6 +65,17 @@ class CacheEpisode:
                                           f"{2 * layout.DIM}", join_uri(self.uri, STATES_ACTIONS))
         return data.reshape(-1, 2 * layout.DIM)
 
+    def environment_state(self) -> np.ndarray | None:
+        """(T, E) privileged world state, or None where the episode has none."""
+        dim = self.metadata.get("environment_dim")
+        if not dim:
+            return None
+        data = np.frombuffer(read_bytes(join_uri(self.uri, ENVIRONMENT)), dtype="<f8")
+        if data.size != self.num_steps * dim:
+            raise EpisodeError(self.name, f"{ENVIRONMENT} holds {data.size} values, expected {self.num_steps} "
+                                          f"steps × {dim}", join_uri(self.uri, ENVIRONMENT))
+        return data.reshape(self.num_steps, dim)
+
 
 def write_episode(
     episode: Episode, dest: Path, *, image_size: int = layout.IMAGE_SIZE,
@@ -76,6 +90,8 @@ def write_episode(
     try:
         num_steps = episode.num_steps
         np.concatenate([episode.states, episode.actions], axis=1).astype("<f8").tofile(tmp / STATES_ACTIONS)
+        if episode.environment_state is not None:
+            episode.environment_state.astype("<f8").tofile(tmp / ENVIRONMENT)
         writer = VideoWriter(tmp / VIDEO, encoder)
         with writer:
             for step, frames in enumerate(episode.frames()):
@@ -106,6 +122,7 @@ def write_episode(
             "subtasks": [[s.start_step, s.end_step, s.label] for s in episode.subtasks],
             "source": episode.source_uri,
             "source_format": episode.source_format,
+            "environment_dim": 0 if episode.environment_state is None else int(episode.environment_state.shape[1]),
             **(extra_metadata or {}),
         }
         (tmp / METADATA).write_text(json.dumps(metadata, indent=2))
