@@ -34,6 +34,11 @@ def test_presets_match_the_papers_sizes(name):
     assert abs(count_parameters(policy.vision) / 85.7e6 - 1) < 0.01  # DINOv3 ViT-B/16, as the FLOPs table says
 
 
+def test_a_preset_takes_fields_of_its_backbone_as_a_dict():
+    config = preset("tiny", vision={"summary": "keypoints"}, conditioning="adaln")
+    assert config.vision == replace(preset("tiny").vision, summary="keypoints") and config.conditioning == "adaln"
+
+
 def small_vit(**kw) -> ViT:
     torch.manual_seed(0)
     config = ViTConfig(image_size=32, patch=8, width=128, depth=2, heads=2, **kw)

@@ -105,13 +105,16 @@ TINY_RECIPE = {"time_alpha": 3.0}
 
 
 def preset(name: str, backbone: str | None = None, **overrides) -> PolicyConfig:
-    """The `name` preset with a `backbone` (vit or resnet; None: the preset's default)."""
+    """The `name` preset with a `backbone` (vit or resnet; None: the preset's default); `overrides` are fields of
+    its PolicyConfig, where a dict under "vision" changes fields of the backbone's config."""
     if name not in HEAD_PRESETS:
         raise ValueError(f"unknown model preset {name!r}; available: {', '.join(HEAD_PRESETS)}")
     backbone = backbone or DEFAULT_BACKBONE.get(name, "vit")
     if backbone not in VISION_PRESETS:
         raise ValueError(f"unknown backbone {backbone!r}; available: {', '.join(VISION_PRESETS)}")
     vision = VISION_PRESETS[backbone](name)
+    if isinstance(overrides.get("vision"), dict):  # e.g. {"summary": "keypoints"} from a CLI's JSON
+        vision = replace(vision, **overrides.pop("vision"))
     recipe = TINY_RECIPE if name == "tiny" else {}
     return replace(PolicyConfig(preset=name, vision=vision, head=HEAD_PRESETS[name], **recipe), **overrides)
 
