@@ -14,6 +14,7 @@ from abc_core.sim.experts import STYLES
 from abc_core.sim.station import HOME
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.bottles import BIN_CENTRE, BIN_INNER
+from abc_core.video.cache import CacheEpisode
 from abc_core.video.decode import count_video_frames, iter_video
 from catalog import Catalog
 
@@ -111,6 +112,10 @@ def test_sim_demos_go_through_prepare_data(workspace, tmp_path, prefect_harness)
                     ("bottles-bottles1-seed00001", "op-fast", "indexed")]
     labels = {r[0] for r in catalog.query("SELECT label FROM subtasks")[1]}
     assert {"reach bottle", "grasp", "lift", "move over bin", "release"} <= labels
+    # the recorded object poses reach the training cache, one row per step
+    for row in catalog.select_episodes(datasets=["sim-bottles"]):
+        world = CacheEpisode(row["cache_uri"]).environment_state()
+        assert world.shape == (row["num_steps"], 7)
 
 
 def test_rollout_video_shows_three_views_with_the_score(tmp_path):
