@@ -137,10 +137,12 @@ class Episode:
             raise EpisodeError(self.name, f"{self.states.shape[0]} state rows, {self.actions.shape[0]} action rows",
                                path)
         env = self.environment_state
-        if env is not None and (env.ndim != 2 or env.shape[0] != self.num_steps or not np.isfinite(env).all()):
-            raise EpisodeError(self.name, f"environment state of shape {env.shape}"
-                               f"{'' if np.isfinite(env).all() else ' with non-finite values'}, expected finite "
-                               f"(T = {self.num_steps}, E)", path)
+        if env is not None and (env.ndim != 2 or env.shape[0] != self.num_steps):
+            raise EpisodeError(self.name, f"environment state of shape {env.shape}, expected ({self.num_steps}, E)",
+                               path)
+        if env is not None and not np.isfinite(env).all():
+            raise EpisodeError(self.name, f"{int((~np.isfinite(env)).sum())} non-finite environment state values",
+                               path)
         if self.num_steps == 0:
             raise EpisodeError(self.name, "no steps on the 30 Hz clock", path)
         missing = [r for r in layout.CAMERA_ROLES if r not in self.camera_resolutions]

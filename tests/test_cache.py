@@ -103,6 +103,8 @@ def test_an_environment_state_reaches_the_samples_normalized_and_an_episode_with
     assert "environment_state" not in ChunkDataset(refs, norm, DataConfig(image_size=32, images=False))[0]
     with pytest.raises(EpisodeError, match="environment state of shape"):
         replace(ep, environment_state=world[:-1]).validate()
+    with pytest.raises(EpisodeError, match="1 non-finite environment state values"):
+        replace(ep, environment_state=np.where(np.arange(40)[:, None] == 3, np.nan, world)[:, :1]).validate()
 
 
 def test_rewrite_replaces_the_episode_folder(tmp_path):
