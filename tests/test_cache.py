@@ -94,6 +94,10 @@ def test_an_environment_state_reaches_the_samples_normalized_and_an_episode_with
     stats = environment_stats(refs)
     assert np.allclose(stats.mean, world.mean(0)) and np.allclose(stats.std, world.std(0))
     assert environment_stats(refs[1:]) is None
+    narrow = cache.write_episode(replace(ep, episode_id="e3", environment_state=world[:, :2]),
+                                 tmp_path / "train" / "episode_e3")
+    with pytest.raises(ValueError, match="episode e3 .*: environment state 2 wide, expected 5"):
+        environment_stats([*refs, EpisodeRef(str(narrow), "d", "e3", 40)])
     norm = compute_norm_stats([cache.CacheEpisode(r.cache_uri).states_actions() for r in refs])
     data = ChunkDataset(refs, norm, DataConfig(image_size=32, images=False), stats)
     first, other = data[7], data[40 + 7]

@@ -386,6 +386,21 @@ def bright_squares(b: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tens
     return images, (xy.float() - 15) / 8
 
 
+def fit(policy: ABCPolicy, batches, g: torch.Generator, steps: int) -> None:
+    """`steps` AdamW steps (LR 1e-3) on `batches(16)`, with flow draws from `g`."""
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    for _ in range(steps):
+        loss = policy.loss(batches(16), policy.draw(16, g))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+
+def mean_spread(x: torch.Tensor) -> float:
+    """The mean error of predicting the batch mean: what a model that ignores its input scores."""
+    return (x - x.mean(0)).norm(dim=-1).mean().item()
+
+
 @pytest.mark.parametrize(("conditioning", "summary"), [("xattn", "mean"), ("adaln", "keypoints")])
 def test_a_resnet_policy_learns_actions_that_depend_on_where_an_object_is(conditioning, summary):
     """The action is the position of a bright square: only a backbone that locates it can fit the chunks, through
@@ -410,13 +425,8 @@ def test_a_resnet_policy_learns_actions_that_depend_on_where_an_object_is(condit
             return (policy.sample(cond, generator=torch.Generator().manual_seed(1)) - test["actions"]).norm(
                 dim=-1).mean().item()
 
-    spread = (test["actions"] - test["actions"].mean(0)).norm(dim=-1).mean().item()  # predicting the mean
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
-    for _ in range(600):
-        loss = policy.loss(squares(16), policy.draw(16, g))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    spread = mean_spread(test["actions"])
+    fit(policy, squares, g, steps=600)
     assert action_error() < 0.4 * spread, (action_error(), spread)
 
 
@@ -503,13 +513,8 @@ def test_the_environment_state_loss_teaches_the_encoder_where_an_object_is():
             cond = policy.encode(test["images"], test["state"], test["prompt"])
             return (policy.aux_state(cond.images) - test["environment_state"]).norm(dim=-1).mean().item()
 
-    spread = (test["environment_state"] - test["environment_state"].mean(0)).norm(dim=-1).mean().item()
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
-    for _ in range(300):
-        loss = policy.loss(squares(16), policy.draw(16, g))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    spread = mean_spread(test["environment_state"])
+    fit(policy, squares, g, steps=300)
     assert state_error() < 0.4 * spread, (state_error(), spread)
 
     data, draws = squares(4), policy.draw(4, torch.Generator().manual_seed(0))

@@ -70,18 +70,24 @@ class DataConfig:
 
 
 def environment_stats(episodes: Sequence[EpisodeRef]) -> Stats | None:
-    """Normalization stats of the episodes' recorded environment state, None where none has one; an episode whose
-    width differs from the others' is an error that names it."""
-    arrays = {e.cache_uri: CacheEpisode(e.cache_uri).environment_state() for e in episodes}
-    found = {uri: a for uri, a in arrays.items() if a is not None}
-    if not found:
-        return None
-    width = next(iter(found.values())).shape[1]
-    for e in episodes:
-        if e.cache_uri in found and found[e.cache_uri].shape[1] != width:
-            raise ValueError(f"episode {e.episode_id} ({e.cache_uri}): environment state {found[e.cache_uri].shape[1]}"
-                             f" wide, expected {width} like the other episodes")
-    return column_stats(found.values())[0]
+    """Normalization stats of the episodes' recorded environment state (each episode once, however many windows
+    of it are selected), None where none has one; an episode whose width differs from the first's is an error
+    that names it."""
+    found, width = [], None
+    for e in {e.cache_uri: e for e in episodes}.values():
+        env = CacheEpisode(e.cache_uri).environment_state()
+        if env is not None:
+            width = width or env.shape[1]
+            found.append(checked_width(e, env, width))
+    return column_stats(found)[0] if found else None
+
+
+def checked_width(ep: EpisodeRef, env: np.ndarray, width: int) -> np.ndarray:
+    """`env`, unless its width is not `width`: then an error naming the episode."""
+    if env.shape[1] != width:
+        raise ValueError(f"episode {ep.episode_id} ({ep.cache_uri}): environment state {env.shape[1]} wide, "
+                         f"expected {width} like the other episodes")
+    return env
 
 
 @dataclass
@@ -146,10 +152,7 @@ class ChunkDataset(Dataset):
     def _environment_at(self, ep: EpisodeRef, k: int) -> dict:
         env = _recent(self._environment, ep.cache_uri, lambda: CacheEpisode(ep.cache_uri).environment_state())
         width = len(self.environment.mean)
-        if env is not None and env.shape[1] != width:
-            raise ValueError(f"episode {ep.episode_id} ({ep.cache_uri}): environment state {env.shape[1]} wide, "
-                             f"expected {width}")
-        row = np.zeros(width) if env is None else self.environment.normalize(env[k])
+        row = np.zeros(width) if env is None else self.environment.normalize(checked_width(ep, env, width)[k])
         return {"environment_state": torch.from_numpy(row.astype(np.float32)),
                 "has_environment_state": torch.tensor(env is not None)}
 
