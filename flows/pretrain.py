@@ -17,11 +17,13 @@ def pretrain(datasets: list[str] | None = None, where: str | None = None, mixtur
              vision_weights: str | None = None, text_weights: str | None = None, nproc: int = 1,
              run_name: str | None = None, train: TrainConfig = TrainConfig(), policy: dict | None = None) -> dict:
     """`backbone`: vit or resnet (none: the preset's); `train`: the training settings (a partial dict is filled from
-    the pretraining recipe); `policy`: other fields of the preset's PolicyConfig, e.g. {"time_alpha": 1.5}."""
-    policy = model_preset(preset, backbone, conditioning=conditioning, max_prefix=max_prefix,
-                          vision_weights=vision_weights, text_weights=text_weights, **(policy or {}))
+    the pretraining recipe); `policy`: other fields of the preset's PolicyConfig, e.g. {"time_alpha": 1.5} (a
+    field also given as an argument, such as conditioning, is taken from `policy`)."""
+    policy = model_preset(preset, backbone, **{"conditioning": conditioning, "max_prefix": max_prefix,
+                                               "vision_weights": vision_weights, "text_weights": text_weights,
+                                               **(policy or {})})
     selection = {"where": where, "datasets": datasets}
-    run_id = run_name or run_id_for("pretrain", preset, conditioning, {
+    run_id = run_name or run_id_for("pretrain", preset, policy.conditioning, {
         "selection": selection, "mixture": mixture, "policy": policy.to_json(), "train": train.__dict__})
     data = select_training_data(where, datasets, mixture)
     return run_training("pretrain", run_id, policy, train, data, mixture=mixture, selection=selection, nproc=nproc)

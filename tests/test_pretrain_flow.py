@@ -32,6 +32,8 @@ def test_pretrain_selects_by_sql_trains_and_resumes(workspace, tmp_path):
     again = pretrain(datasets=["demo"], where="operator_id = 'op-0'", train=tiny)
     assert again["run_id"] == summary["run_id"] and again["step"] == 2
     assert catalog.rows("SELECT count(*) AS n FROM checkpoints")[0]["n"] == 1  # resumed at the end: nothing new
+    adaln = pretrain(datasets=["demo"], train=tiny, policy={"conditioning": "adaln"})  # a field the flow also takes
+    assert catalog.checkpoint(adaln["last"])["conditioning"] == "adaln" and adaln["run_id"] != summary["run_id"]
 
     import asyncio
 
