@@ -41,6 +41,7 @@ test: $(BIN)/.installed system
 
 bench: $(BIN)/.installed system
 	$(BIN)/python -m bench.reencode
+	$(BIN)/python -m bench.catalog
 	$(BIN)/python -m bench.frame_access
 	$(BIN)/python -m bench.sim
 	$(BIN)/python -m bench.train

@@ -1,14 +1,13 @@
-"""Re-encode and catalog benchmark: `python -m bench.reencode [--seconds 60] [--quick]`.
+"""Re-encode benchmark: `python -m bench.reencode [--seconds 60] [--quick]`.
 
-Part 1 encodes one synthetic stacked episode (224×672 RGB, 30 fps, moving shapes plus mild noise, generated once
+It encodes one synthetic stacked episode (224×672 RGB, 30 fps, moving shapes plus mild noise, generated once
 in memory) with our encoder (`abc_core.video.encode.encode_video`, PyAV + libx264) and with the `ffmpeg` command
 line fed the same raw frames on stdin, both with the cache's x264 settings (crf 18, preset fast, GOP 30, no
 B-frames, time base 1/15360, +faststart), at x264 threads=1 and threads=auto; each output is checked with
 `verify_cache_video`. It also times the checker itself and the whole per-episode path `write_episode`
 (letterbox three 640×480 cameras, stack, encode, verify, write metadata).
 
-Part 2 bulk-loads a synthetic catalog (the real schema, 195 tasks in the 7 categories, ~50 operators) into a
-temporary DuckDB file and times the catalog's named views and a join on a read-only connection.
+The catalog's query latency at ABC-130K's size is `bench.catalog`'s.
 
 Everything is measured in the same run and printed as one table, with the machine's load at start and end.
 """
@@ -23,7 +22,6 @@ import statistics
 import subprocess
 import tempfile
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -31,9 +29,7 @@ from pathlib import Path
 
 import av
 import cv2
-import duckdb
 import numpy as np
-import pyarrow as pa
 from rich.console import Console
 from rich.table import Table
 
@@ -42,10 +38,8 @@ from abc_core.episode import Episode, EpisodeError
 from abc_core.video.cache import VIDEO, verify_cache_video, write_episode
 from abc_core.video.encode import X264_PARAMS, EncoderSettings, encode_video
 from bench.machine import machine_load
-from catalog import Catalog
 
 REPEATS = 3  # timed runs per encode measurement (median reported)
-QUERY_RUNS = 20  # timed runs per catalog query, after one warm-up
 CAMERA_WIDTH, CAMERA_HEIGHT = 640, 480  # source cameras for the write_episode row
 SOURCE_POOL = 90  # distinct source frames per camera, cycled (3 s; keeps 60 s of 3 cameras out of memory)
 STACK_WIDTH, STACK_HEIGHT = layout.IMAGE_SIZE, layout.IMAGE_SIZE * len(layout.CAMERA_ROLES)
@@ -233,151 +227,6 @@ def bench_write_episode(num_steps: int, workdir: Path) -> list[Row]:
     return rows
 
 
-# -- part 2: catalog -----------------------------------------------------------------------------------------------
-DATASET = "abc-130k"
-VERBS = ("pick up", "place", "push", "pull", "open", "close", "fold", "unfold", "hand over", "insert", "lift",
-         "rotate", "pour", "sweep", "stack", "unstack", "flip", "hang", "grasp", "release")
-OBJECTS = ("the cup", "the towel", "the box", "the lid", "the drawer", "the marker", "the plate", "the bottle",
-           "the block", "the mug", "the cloth", "the peg", "the plug", "the bowl", "the spoon", "the sponge",
-           "the shirt", "the paper", "the tray", "the bag")
-QUERIES = {
-    "hours by task (view hours_by_task)": "SELECT * FROM hours_by_task",
-    "hours by operator (view hours_by_operator)": "SELECT * FROM hours_by_operator",
-    "hours by category (view hours_by_category)": "SELECT * FROM hours_by_category",
-    "annotated hours (view annotated_hours: episodes LEFT JOIN subtasks)": "SELECT * FROM annotated_hours",
-    "explicit join: episodes JOIN subtasks GROUP BY label":
-        "SELECT s.label, count(*) AS subtasks, count(DISTINCT e.episode_id) AS episodes, "
-        "sum(s.end_step - s.start_step) / 30 / 3600 AS hours "
-        "FROM episodes e JOIN subtasks s USING (dataset, episode_id) "
-        "WHERE e.status <> 'failed' GROUP BY s.label ORDER BY hours DESC",
-    "raw GROUP BY task on episodes (the `abc sql` example)":
-        "SELECT task, sum(duration_s) / 3600 AS hours FROM episodes GROUP BY task ORDER BY hours DESC",
-}
-
-
-def synthetic_catalog(n_episodes: int, n_subtasks: int, categories: list[str], seed: int = 0) -> dict[str, pa.Table]:
-    """Rows for the tasks, operators, episodes and subtasks tables, shaped like ABC-130K: 195 tasks with
-    Zipf-like popularity, 50 operators, durations 7–469 s (mean ≈ 95 s), a year of collection, ~96 % indexed,
-    subtasks on ~45 % of the episodes."""
-    rng = np.random.default_rng(seed)
-    tasks = [f"{categories[i % len(categories)]}-{i:03d}" for i in range(195)]
-    task_weights = 1 / (np.arange(len(tasks)) + 10.0)
-    operators = [f"op-{k:02d}" for k in range(50)]
-    operator_weights = rng.lognormal(0, 0.6, len(operators))
-
-    task_idx = rng.choice(len(tasks), n_episodes, p=task_weights / task_weights.sum())
-    num_steps = (np.clip(rng.gamma(2.0, 47.0, n_episodes), 7, 469) * layout.FPS).astype(np.int32)
-    ids = np.array([str(uuid.UUID(bytes=b.tobytes())) for b in rng.integers(0, 256, (n_episodes, 16), np.uint8)])
-    task_names = np.array(tasks)[task_idx]
-    status = rng.choice(["indexed", "encoded", "ingested", "failed"], n_episodes, p=[0.96, 0.015, 0.01, 0.015])
-    failed = status == "failed"
-    encoded = (status == "indexed") | (status == "encoded")
-    split = np.where(rng.random(n_episodes) < 0.1, "val", "train")
-    collected = np.datetime64("2025-01-01T00:00:00", "us") + rng.integers(0, 365 * 86400 * 10**6, n_episodes)
-    episodes = pa.table({
-        "dataset": pa.array([DATASET] * n_episodes),
-        "episode_id": ids,
-        "task": task_names,
-        "operator_id": np.array(operators)[rng.choice(len(operators), n_episodes,
-                                                      p=operator_weights / operator_weights.sum())],
-        "prompt": np.char.add("do the task ", task_names),
-        "collected_at": pa.array(collected, pa.timestamp("us")),
-        "duration_s": num_steps / layout.FPS,
-        "num_steps": num_steps,
-        "source_uri": np.char.add(np.char.add(f"s3://{DATASET}/raw/", task_names),
-                                  np.char.add("/episode_", np.char.add(ids, "/episode.mcap"))),
-        "source_format": pa.array(["abc-mcap"] * n_episodes),
-        "cache_uri": pa.array(np.char.add(f"cache/{DATASET}/episode_", ids), mask=~encoded),
-        "bytes": pa.array(num_steps.astype(np.int64) * 2600, mask=~encoded),
-        "split": pa.array(split, mask=~encoded),
-        "status": status,
-        "failed_stage": pa.array(np.full(n_episodes, "reencode"), mask=~failed),
-        "error": pa.array(np.full(n_episodes, "frame 812: invalid NAL unit"), mask=~failed),
-    })
-
-    annotated = np.flatnonzero(~failed & (rng.random(n_episodes) < 0.45))
-    owner = np.sort(rng.choice(annotated, n_subtasks))
-    steps = num_steps[owner]
-    start = (rng.random(n_subtasks) * (steps - 1)).astype(np.int32)
-    end = start + 1 + (rng.random(n_subtasks) * (steps - start - 1)).astype(np.int32)
-    labels = np.array([f"{v} {o}" for v in VERBS for o in OBJECTS])
-    subtasks = pa.table({
-        "dataset": pa.array([DATASET] * n_subtasks), "episode_id": ids[owner],
-        "start_step": start, "end_step": end, "label": labels[rng.integers(0, len(labels), n_subtasks)],
-    })
-    return {
-        "tasks": pa.table({"name": tasks, "category": [categories[i % len(categories)] for i in range(len(tasks))],
-                           "prompt": [f"do the task {t}" for t in tasks]}),
-        "operators": pa.table({"operator_id": operators}),
-        "episodes": episodes,
-        "subtasks": subtasks,
-    }
-
-
-def load_catalog(catalog: Catalog, tables: dict[str, pa.Table]) -> None:
-    """Insert the Arrow tables in one write transaction, naming columns so that later migrations' extra
-    columns take their defaults."""
-    with catalog.writer() as con:
-        con.execute("INSERT INTO datasets (name, format, root_uri) VALUES (?, 'abc-mcap', ?)",
-                    [DATASET, f"s3://{DATASET}/raw"])
-        for name, table in tables.items():
-            columns = ", ".join(table.column_names)
-            con.register("staging", table)
-            con.execute(f"INSERT INTO {name} ({columns}) SELECT {columns} FROM staging")
-            con.unregister("staging")
-
-
-def time_query(con: duckdb.DuckDBPyConnection, sql: str) -> tuple[list[float], int]:
-    rows = len(con.execute(sql).fetchall())  # warm-up
-    seconds = []
-    for _ in range(QUERY_RUNS):
-        start = time.perf_counter()
-        con.execute(sql).fetchall()
-        seconds.append(time.perf_counter() - start)
-    return seconds, rows
-
-
-def open_reader(catalog: Catalog) -> None:
-    with catalog.reader() as con:
-        con.execute("SELECT 1").fetchall()
-
-
-def bench_catalog(n_episodes: int, n_subtasks: int, workdir: Path) -> list[Row]:
-    catalog = Catalog(workdir / "catalog.duckdb")
-    log.log(f"building a catalog of {n_episodes} episodes and {n_subtasks} subtasks")
-    start = time.perf_counter()
-    catalog.migrate()
-    with catalog.reader() as con:
-        categories = [c for (c,) in con.execute("SELECT name FROM task_categories ORDER BY name").fetchall()]
-    migrated = time.perf_counter()
-    tables = synthetic_catalog(n_episodes, n_subtasks, categories)
-    generated = time.perf_counter()
-    load_catalog(catalog, tables)
-    loaded = time.perf_counter()
-
-    hours = float(np.sum(tables["episodes"]["duration_s"].to_numpy())) / 3600
-    size_mb = catalog.path.stat().st_size / 1e6
-    rows = [
-        Row("2 catalog", "build: create file + migrate schema", "", f"{(migrated - start) * 1e3:.0f}", "ms"),
-        Row("2 catalog", "build: generate synthetic rows (numpy → Arrow)", "", f"{(generated - migrated) * 1e3:.0f}",
-            "ms", "", f"{n_episodes:,} episodes ({hours:,.0f} h), {n_subtasks:,} subtasks, 195 tasks, "
-                      f"{len(categories)} categories, 50 operators"),
-        Row("2 catalog", "build: bulk INSERT … SELECT from Arrow, one transaction, commit + close", "",
-            f"{(loaded - generated) * 1e3:.0f}", "ms", f"{size_mb:.1f} MB", "file size after close"),
-    ]
-    reader_seconds = timed_alternating({"open": partial(open_reader, catalog)}, QUERY_RUNS)["open"]
-    rows.append(Row("2 catalog", "open + close a read-only connection (Catalog.reader)", "",
-                    f"{statistics.median(reader_seconds) * 1e3:.1f}", "ms", "", f"median of {QUERY_RUNS}"))
-    with catalog.reader() as con:
-        threads = con.execute("SELECT current_setting('threads')").fetchone()[0]
-        for what, sql in QUERIES.items():
-            seconds, n_rows = time_query(con, sql)
-            rows.append(Row("2 catalog", what, "", f"{statistics.median(seconds) * 1e3:.1f}", "ms", f"{n_rows} rows",
-                            f"median of {QUERY_RUNS} after warm-up; min {min(seconds) * 1e3:.1f}, "
-                            f"max {max(seconds) * 1e3:.1f}; DuckDB {duckdb.__version__}, {threads} threads"))
-    return rows
-
-
 # -- report --------------------------------------------------------------------------------------------------------
 def report(rows: list[Row], title: str, caption: str) -> None:
     table = Table(title=title, caption=caption, show_lines=False)
@@ -396,12 +245,10 @@ def report(rows: list[Row], title: str, caption: str) -> None:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m bench.reencode", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60, help="episode length in seconds (default 60)")
-    parser.add_argument("--episodes", type=int, default=135_000, help="catalog episodes (default 135000)")
-    parser.add_argument("--subtasks", type=int, default=300_000, help="catalog subtasks (default 300000)")
-    parser.add_argument("--quick", action="store_true", help="smoke run: a 4 s episode, a 5k-episode catalog")
+    parser.add_argument("--quick", action="store_true", help="smoke run: a 4 s episode")
     args = parser.parse_args(argv)
     if args.quick:
-        args.seconds, args.episodes, args.subtasks = 4, 5_000, 10_000
+        args.seconds = 4
 
     cores = len(os.sched_getaffinity(0))
     rows = [Row("0 machine", "load average 1 / 5 / 15 min at start", "", machine_load(), "",
@@ -415,12 +262,10 @@ def main(argv: list[str] | None = None) -> None:
         rows += bench_encoders(frames, workdir)
         del frames
         rows += bench_write_episode(num_steps, workdir)
-        rows += bench_catalog(args.episodes, args.subtasks, workdir)
     rows.insert(1, Row("0 machine", "load average 1 / 5 / 15 min at end", "", machine_load(), "", "",
                        f"nproc {cores}"))
-    report(rows, title=f"Re-encode and catalog benchmark: {args.seconds:g} s episode ({num_steps} frames "
-                       f"{STACK_WIDTH}×{STACK_HEIGHT}), catalog {args.episodes:,} episodes / "
-                       f"{args.subtasks:,} subtasks",
+    report(rows, title=f"Re-encode benchmark: {args.seconds:g} s episode ({num_steps} frames "
+                       f"{STACK_WIDTH}×{STACK_HEIGHT})",
            caption=f"{ffmpeg_version}; PyAV {av.__version__}; x264 settings crf {EncoderSettings().crf}, preset "
                    f"{EncoderSettings().preset}, {X264_PARAMS}; encode medians of {REPEATS} runs (alternating "
                    f"ours/ffmpeg), ffmpeg timed including piping the frames")

@@ -17,9 +17,12 @@ from pathlib import Path
 
 import duckdb
 
+from catalog.taxonomy import Taxonomy, add_task, fill_task_keys
+
 MIGRATIONS = Path(__file__).parent / "migrations"
+TAXONOMY_MIGRATION = 5
 VIEWS = ("hours_by_task", "hours_by_category", "hours_by_operator", "annotated_hours", "usable_episodes",
-         "checkpoint_scores", "checkpoint_lineage")
+         "task_variants", "checkpoint_scores", "checkpoint_lineage")
 # DuckDB refuses a read-only and a read-write connection to one file in the same process, and threads of one
 # process (Prefect's thread pool) would otherwise meet that way: connections of this process take turns.
 _PROCESS_LOCK = threading.RLock()
@@ -69,7 +72,7 @@ def _is_lock_error(e: Exception) -> bool:
     return "lock" in str(e).lower() and ("could not set" in str(e).lower() or "conflicting" in str(e).lower())
 
 
-class Catalog:
+class Catalog(Taxonomy):
     def __init__(self, path: Path, lock_timeout_s: float = 120.0):
         self.path = Path(path)
         self.lock_timeout_s = lock_timeout_s
@@ -144,6 +147,8 @@ class Catalog:
             con.execute("INSERT INTO schema_migrations (version, name) VALUES (?, ?)", [version, file.stem])
             con.commit()
             applied.append(version)
+        if TAXONOMY_MIGRATION in applied:  # the normal forms of the task names it found are computed here
+            fill_task_keys(con)
         return applied
 
     def schema_version(self) -> int:
@@ -225,9 +230,7 @@ class Catalog:
                 con.executemany("INSERT INTO subtasks VALUES (?, ?, ?, ?, ?)",
                                 [[ep.dataset, ep.episode_id, s, e, label] for s, e, label in ep.subtasks])
             if ep.task:
-                con.execute("INSERT INTO tasks (name, category, prompt) VALUES (?, ?, ?) ON CONFLICT (name) DO "
-                            "UPDATE SET category = coalesce(excluded.category, tasks.category), "
-                            "prompt = coalesce(tasks.prompt, excluded.prompt)", [ep.task, category, ep.prompt])
+                add_task(con, ep.task, category, ep.prompt)
             if ep.operator_id:
                 con.execute("INSERT INTO operators (operator_id) VALUES (?) ON CONFLICT DO NOTHING",
                             [ep.operator_id])

@@ -64,3 +64,45 @@ def test_tables_print_what_cells_hold_not_markup(workspace):
     assert result.exit_code == 0, result.output
     for text in ("episode_7: [/abs/top.mp4]", "error [reason]", "[bold]x[/bold] :smile:"):
         assert text in result.output
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_an_unknown_category_is_refused_before_ingest(workspace, tmp_path):
+    synthetic.write_dataset(tmp_path / "raw", episodes=1, seconds=0.5)
+    result = runner.invoke(app, ["ingest", str(tmp_path / "raw"), "--format", "recorder", "--category", "handover"])
+    assert result.exit_code == 2 and "unknown task category 'handover': expected one of" in result.output
+    assert runner.invoke(app, ["sql", "SELECT count(*) AS n FROM episodes"]).output.count("│ 0 ") == 1
+
+
+def test_data_commands_curate_tasks(workspace, tmp_path, monkeypatch):
+    from datetime import datetime
+
+    from catalog import Catalog
+    from catalog.db import EpisodeRow
+
+    monkeypatch.setenv("ABC_USER", "curator")
+    catalog = Catalog(workspace.create().catalog_path)
+    catalog.ensure_dataset("ds", "recorder", "file:///d")
+    for i, task in enumerate(["sorting legos into containers", "sort the legos into the containers", "fold it"]):
+        catalog.record_ingested(EpisodeRow("ds", f"e{i}", task, "op", task, datetime(2026, 1, 1), 60.0, 1800,
+                                           f"file:///d/e{i}", "recorder"))
+    out = runner.invoke(app, ["data", "tasks"]).output
+    assert "sorting legos" in out and "sort the legos" not in out
+    assert runner.invoke(app, ["data", "categorize", "sort the legos into the containers", "sorting"]).exit_code == 0
+    bad = runner.invoke(app, ["data", "categorize", "fold it", "origami"])
+    assert bad.exit_code == 2 and "unknown task category 'origami'" in bad.output
+    assert runner.invoke(app, ["data", "separate-task", "sort the legos into the containers"]).exit_code == 0
+    merged = runner.invoke(app, ["data", "merge-tasks", "fold it", "--into", "sort the legos into the containers"])
+    assert merged.exit_code == 0 and "-> sort the legos into the containers" in merged.output
+    path = tmp_path / "tasks.csv"
+    assert runner.invoke(app, ["data", "task-map", "--write", str(path)]).exit_code == 0
+    path.write_text(path.read_text().replace("fold it,sort the legos into the containers,sorting",
+                                             "fold it,,folding"))
+    read = runner.invoke(app, ["data", "task-map", "--read", str(path)])
+    assert read.exit_code == 0 and "1 separated" in read.output and "1 categorized" in read.output
+    assert {r["task"]: r["category"] for r in catalog.view("hours_by_task")} == {
+        "fold it": "folding", "sort the legos into the containers": "sorting",
+        "sorting legos into containers": "sorting"}
+    assert runner.invoke(app, ["data", "edits"]).output.count("curator") == 5
+    assert [r["kind"] for r in catalog.rows("SELECT kind FROM edits ORDER BY edit_id")] == [
+        "categorize", "separate-task", "merge-tasks", "separate-task", "categorize"]

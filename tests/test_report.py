@@ -33,7 +33,7 @@ def fill(catalog: Catalog) -> None:
                                                    ("mugs", "op-fast", 42.0)]):
         catalog.record_ingested(EpisodeRow("sim", f"e{i}", task, operator, "p", datetime(2026, 1, 1), seconds,
                                            int(seconds * 30), f"/data/e{i}", "recorder"),
-                                category="articulated" if task == "mugs" else "pick-and-place")
+                                category="pick-and-place")
     for run, parent in (("base", None), ("tuned", "base/step_0000020")):
         catalog.record_run(run, "pretrain" if parent is None else "finetune", {}, f"/runs/{run}", parent)
         for step in (10, 20):

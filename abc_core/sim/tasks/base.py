@@ -35,7 +35,7 @@ class SimTask(ABC):
     name: str
     prompt: str
     time_limit_s: float
-    category: str  #: the catalog's task category (catalog/migrations/0001_initial.sql)
+    category: str  #: the catalog's task category (catalog/migrations/0005_taxonomy.sql)
 
     @abstractmethod
     def add_objects(self, spec: mujoco.MjSpec) -> None:

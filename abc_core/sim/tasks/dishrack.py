@@ -48,7 +48,7 @@ class Dishrack(SimTask):
     name = "dishrack"
     prompt = "put the plates in the dish rack"
     time_limit_s = 180.0
-    category = "insertion"  # plates go into the rack's slots
+    category = "insertion-ejection"  # plates go into the rack's slots
 
     def __init__(self):
         self._picked = [False] * PLATES

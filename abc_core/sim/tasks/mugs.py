@@ -28,7 +28,7 @@ class Mugs(SimTask):
     name = "mugs"
     prompt = "turn the mugs right side up"
     time_limit_s = 120.0
-    category = "articulated"  # the catalog files reorienting objects (flipping) there
+    category = "pick-and-place"
 
     def __init__(self, mugs: int = 2):
         if not 1 <= mugs <= 2:
