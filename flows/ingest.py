@@ -38,6 +38,8 @@ def ingest(path: str, format: str = "auto", dataset: str | None = None, task: st
     if not uris:
         raise NothingDone(f"{root}: no {format} episodes found", dataset)
     catalog = Catalog(Workspace.from_env().create().catalog_path)
+    if category is not None:
+        catalog.check_category(category)  # refused before anything is recorded
     catalog.ensure_dataset(dataset, format, source_uri(root), options, val_fraction)
     done = {r["source_uri"] for r in catalog.episodes(dataset) if r["status"] != "failed"}
     todo = [u for u in uris if u not in done]
