@@ -1,6 +1,7 @@
 """`abc data`: curate the catalog's data. Tasks: the canonical tasks with their variants and categories, the
-normaliser's proposed merges, merges, separations and categories by hand or from an edited task map; every edit
-is logged (`abc data edits`)."""
+normaliser's proposed merges, merges, separations and categories by hand or from an edited task map. Episodes:
+drop and restore, trim, relabel, reassign, split and merge datasets, none of it rewriting a source or the cache.
+Every edit is logged (`abc data edits`)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import typer
 
 from abc_cli.output import console, fail, print_rows
 from abc_core.workspace import Workspace
+from catalog.editing import parse_ranges
 
 app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False)
 
@@ -21,12 +23,26 @@ def _catalog():
 
 
 def _edit(action, *args):
-    from catalog.taxonomy import TaxonomyError
+    """Run an edit; a refused one ends the command with its reason (nothing was changed)."""
+    import duckdb
+
+    from catalog import ReadOnlyViolation
 
     try:
         return action(*args)
-    except TaxonomyError as e:
+    except (ValueError, ReadOnlyViolation, duckdb.Error) as e:  # an edit's refusals are ValueErrors
         fail(str(e))
+
+
+WHERE_OPT = typer.Option(None, "--where", help="SQL predicate over the episodes table")
+EPISODE_OPT = typer.Option([], "--episode", "-e", help="DATASET/EPISODE_ID (repeatable)")
+
+
+def _chosen(where: str | None, episode: list[str]) -> tuple[object, list, str]:
+    """The catalog, the episodes an edit applies to, and how they were chosen (the log's target)."""
+    catalog = _catalog()
+    keys = _edit(catalog.episode_keys, where, episode)
+    return catalog, keys, " OR ".join(filter(None, [where and f"({where})", *episode]))
 
 
 @app.command()
@@ -98,3 +114,113 @@ def edits(limit: int = typer.Option(50, "--limit", help="the newest N")) -> None
     """The edit log: what was changed, by whom and when."""
     print_rows(_catalog().rows("SELECT edit_id, applied_at, applied_by, kind, target, details FROM edits "
                                "ORDER BY edit_id DESC LIMIT ?", [limit]), title="edits")
+
+
+@app.command()
+def drop(where: str | None = WHERE_OPT, episode: list[str] = EPISODE_OPT,
+         reason: str = typer.Option(..., "--reason", help="why (kept with the episode and in the log)")) -> None:
+    """Leave episodes out of every view, selection and training run (`abc data restore` brings them back)."""
+    catalog, keys, target = _chosen(where, episode)
+    console.print(f"dropped {_edit(catalog.drop_episodes, keys, reason, target)} episodes")
+
+
+@app.command()
+def restore(where: str | None = WHERE_OPT, episode: list[str] = EPISODE_OPT) -> None:
+    """Bring dropped episodes back."""
+    catalog, keys, target = _chosen(where, episode)
+    console.print(f"restored {_edit(catalog.restore_episodes, keys, target)} episodes")
+
+
+@app.command()
+def trim(where: str | None = WHERE_OPT, episode: list[str] = EPISODE_OPT,
+         ranges: str | None = typer.Option(None, "--ranges", help="steps to cut, e.g. 0:45,900: (end exclusive)"),
+         idle: bool = typer.Option(False, "--idle", help="cut each episode's idle head and tail"),
+         tolerance: float = typer.Option(0.01, "--tolerance", help="--idle: the largest action change (rad or "
+                                         "gripper fraction) that is still idle"),
+         undo: bool = typer.Option(False, "--undo", help="remove the episodes' cuts")) -> None:
+    """Cut step ranges out of episodes: training reads the windows that are left, from the untouched cache."""
+    if sum([ranges is not None, idle, undo]) != 1:
+        fail("give one of --ranges, --idle or --undo")
+    catalog, keys, target = _chosen(where, episode)
+    if undo:
+        console.print(f"removed {_edit(catalog.uncut, keys, target)} cuts")
+        return
+    if ranges is not None:
+        wanted = _edit(lambda: {k: parse_ranges(ranges) for k in keys})
+    else:
+        wanted = _idle_cuts(catalog, keys, tolerance)
+    if not any(wanted.values()):
+        console.print("nothing to cut")
+        return
+    console.print(f"cut {_edit(catalog.cut_steps, {k: v for k, v in wanted.items() if v}, target)} steps of "
+                  f"{sum(bool(v) for v in wanted.values())} episodes")
+
+
+def _idle_cuts(catalog, keys, tolerance: float) -> dict:
+    from tqdm import tqdm
+
+    from abc_core import layout
+    from abc_core.data.idle import active_window
+    from abc_core.video.cache import CacheEpisode
+
+    rows = {(r["dataset"], r["episode_id"]): r for r in catalog.rows(
+        "SELECT dataset, episode_id, cache_uri, num_steps FROM episodes WHERE cache_uri IS NOT NULL")}
+    missing = [f"{d}/{e}" for d, e in keys if (d, e) not in rows]
+    if missing:
+        fail(f"--idle reads the training cache, which these episodes do not have yet: {', '.join(missing[:20])}")
+    wanted = {}
+    for key in tqdm(keys, desc="idle heads and tails", unit="ep"):
+        actions = CacheEpisode(rows[key]["cache_uri"]).states_actions()[:, layout.DIM:]
+        start, stop = active_window(actions, tolerance)
+        if stop <= start:
+            fail(f"{key[0]}/{key[1]}: never moves by more than {tolerance} (drop it instead)")
+        wanted[key] = [(0, start)] * (start > 0) + [(stop, None)] * (stop < len(actions))
+    return wanted
+
+
+@app.command()
+def relabel(where: str | None = WHERE_OPT, episode: list[str] = EPISODE_OPT,
+            prompt: str | None = typer.Option(None, "--prompt", help="the new instruction"),
+            subtask: str | None = typer.Option(None, "--subtask", help="OLD=NEW: rename a subtask label")) -> None:
+    """Relabel episodes' prompts, or rename a subtask label in them."""
+    if (prompt is None) == (subtask is None):
+        fail("give --prompt TEXT or --subtask OLD=NEW")
+    catalog, keys, target = _chosen(where, episode)
+    if prompt is not None:
+        console.print(f"relabelled {_edit(catalog.relabel_prompts, keys, prompt, target)} episodes")
+        return
+    old, sep, new = subtask.partition("=")
+    if not sep:
+        fail(f"--subtask {subtask!r}: expected OLD=NEW")
+    console.print(f"renamed {_edit(catalog.relabel_subtasks, keys, old, new, target)} subtask segments")
+
+
+@app.command()
+def reassign(where: str | None = WHERE_OPT, episode: list[str] = EPISODE_OPT,
+             operator: str = typer.Option(..., "--operator", help="the operator id the episodes are by")) -> None:
+    """Reassign episodes to an operator."""
+    catalog, keys, target = _chosen(where, episode)
+    console.print(f"reassigned {_edit(catalog.reassign_operator, keys, operator, target)} episodes")
+
+
+@app.command()
+def split(dataset: str = typer.Argument(..., help="the dataset to split"),
+          where: str = typer.Option(..., "--where", help="SQL predicate: the episodes that move"),
+          into: str = typer.Option(..., "--into", help="the dataset they move to (created if new)")) -> None:
+    """Move part of a dataset to another."""
+    from abc_core.episode import check_id
+
+    _edit(check_id, "dataset", into)
+    catalog = _catalog()
+    keys = _edit(catalog.episode_keys, f"dataset = '{dataset.replace(chr(39), chr(39) * 2)}' AND ({where})")
+    console.print(f"moved {_edit(catalog.move_episodes, keys, into, f'{dataset}: {where}')} episodes to {into}")
+
+
+@app.command()
+def merge(datasets: list[str] = typer.Argument(..., help="the datasets to merge"),
+          into: str = typer.Option(..., "--into", help="the dataset they become (one of them, or new)")) -> None:
+    """Merge datasets into one (same format and frame rate, no episode id twice)."""
+    from abc_core.episode import check_id
+
+    _edit(check_id, "dataset", into)
+    console.print(f"moved {_edit(_catalog().merge_datasets, datasets, into)} episodes to {into}")

@@ -248,6 +248,8 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
               text_weights: str | None = typer.Option(None, "--text-weights", help="CLIP folder (HF layout)"),
               nproc: int = typer.Option(1, "--nproc", help="DDP processes (torchrun)"),
               run_name: str | None = typer.Option(None, "--run-name", help="default: derived from the parameters"),
+              data_of: str | None = typer.Option(None, "--data-of", help="train on exactly what this run selected "
+                                                 "(as it was, whatever was edited since)"),
               train: TrainConfig = TrainConfig()) -> None:
     """Pretrain ABC-DiT on catalog episodes (the `pretrain` flow); a rerun with the same parameters resumes."""
     from abc_core.models.policy import preset as model_preset
@@ -261,7 +263,7 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
 
     try:
         summary = pretrain(dataset or None, where, weights, preset, backbone, conditioning, max_prefix,
-                           vision_weights, text_weights, nproc, run_name, train=train)
+                           vision_weights, text_weights, nproc, run_name, train=train, data_of=data_of)
     except ValueError as e:
         fail(str(e))
     console.print(summary)

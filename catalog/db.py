@@ -17,6 +17,7 @@ from pathlib import Path
 
 import duckdb
 
+from catalog.editing import Editing, kept_windows
 from catalog.taxonomy import Taxonomy, add_task, fill_task_keys
 
 MIGRATIONS = Path(__file__).parent / "migrations"
@@ -72,7 +73,7 @@ def _is_lock_error(e: Exception) -> bool:
     return "lock" in str(e).lower() and ("could not set" in str(e).lower() or "conflicting" in str(e).lower())
 
 
-class Catalog(Taxonomy):
+class Catalog(Taxonomy, Editing):
     def __init__(self, path: Path, lock_timeout_s: float = 120.0):
         self.path = Path(path)
         self.lock_timeout_s = lock_timeout_s
@@ -310,9 +311,10 @@ class Catalog(Taxonomy):
 
     def select_episodes(self, where: str | None = None, *, datasets: Sequence[str] | None = None,
                         split: str | None = None) -> list[dict]:
-        """Indexed episodes matching a SQL predicate over `usable_episodes` (columns of `episodes` plus `category`),
-        e.g. "operator_id = 'op-0' AND collected_at >= '2026-01-01'", with their subtasks, in a stable order.
-        The rows have the fields of `abc_core.data.dataset.EpisodeRef`."""
+        """Indexed episodes matching a SQL predicate over `usable_episodes` (columns of `episodes` plus
+        `canonical_task`, `category` and `kept_steps`), e.g. "operator_id = 'op-0' AND collected_at >= '2026-01-01'",
+        with their subtasks, in a stable order. An episode with cuts is a row per window its cuts leave (`start`,
+        `stop`). The rows have the fields of `abc_core.data.dataset.EpisodeRef`."""
         conditions, params = ["status = 'indexed'"], []
         if where:
             conditions.append(f"({where})")
@@ -329,9 +331,16 @@ class Catalog(Taxonomy):
                        FILTER (WHERE s.label IS NOT NULL) AS subtasks
             FROM selected e LEFT JOIN subtasks s ON s.dataset = e.dataset AND s.episode_id = e.episode_id
             GROUP BY ALL ORDER BY e.dataset, e.episode_id""", params)
+        cuts: dict[tuple[str, str], list[tuple[int, int]]] = {}
+        for c in self.rows("SELECT * FROM episode_cuts WHERE dataset IN (SELECT unnest(?::VARCHAR[]))",
+                           [sorted({r["dataset"] for r in rows})]) if rows else ():
+            cuts.setdefault((c["dataset"], c["episode_id"]), []).append((c["start_step"], c["end_step"]))
+        windows = []
         for r in rows:
             r["subtasks"] = tuple(map(tuple, r["subtasks"] or ()))
-        return rows
+            cut = cuts.get((r["dataset"], r["episode_id"]))
+            windows += [r | {"start": a, "stop": b} for a, b in kept_windows(r["num_steps"], cut)] if cut else [r]
+        return windows
 
     # -- training -------------------------------------------------------------------------------------------------
     def record_run(self, run_id: str, kind: str, config: dict, run_dir: str, parent: str | None = None,

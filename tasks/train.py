@@ -69,17 +69,26 @@ def select_training_data(where: str | None, datasets: list[str] | None,
     return {"train": train_rows, "val": val_rows}
 
 
+@task(name="recorded-training-data", cache_policy=NONE)
+def recorded_training_data(run_id: str) -> dict:
+    """The train and val episode windows another run selected, as the catalog recorded them when it started."""
+    data = Catalog(Workspace.from_env().catalog_path).run_episodes(run_id)
+    get_run_logger().info("%s's selection: %d train and %d val episode windows", run_id, len(data["train"]),
+                          len(data["val"]))
+    return data
+
+
 @task(name="norm-stats", cache_policy=NONE)
 def run_norm_stats(run_dir: str, train_rows: list[dict], parent_path: str | None) -> str:
-    """The run's norm_stats.json: over its train episodes, or its parent's (a continued policy keeps its
+    """The run's norm_stats.json: over its train episodes' windows, or its parent's (a continued policy keeps its
     normalization). Fixed for the run: a resumed run keeps the stats it started with."""
     path = Path(run_dir) / "norm_stats.json"
     if not path.is_file():
         if parent_path:
             text = (Path(parent_path) / "norm_stats.json").read_text()
         else:
-            text = json.dumps(compute_norm_stats(CacheEpisode(r["cache_uri"]).states_actions()
-                                                 for r in train_rows).to_json())
+            text = json.dumps(compute_norm_stats(CacheEpisode(r["cache_uri"]).states_actions()[
+                r.get("start", 0):r.get("stop")] for r in train_rows).to_json())
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(text)
@@ -122,6 +131,7 @@ def run_training(kind: str, run_id: str, policy: PolicyConfig, config: TrainConf
     from scratch or continuing `parent`."""
     ws = Workspace.from_env().create()
     run_dir = str(ws.run_dir(run_id))
+    Catalog(ws.catalog_path).record_run_episodes(run_id, data)  # what it selected, kept whatever is edited later
     norm_stats = run_norm_stats(run_dir, data["train"], parent.path if parent else None)
     job = TrainJob(run_id=run_id, run_dir=run_dir, policy=policy, train=config,
                    train_episodes=[EpisodeRef(**r) for r in data["train"]],

@@ -34,6 +34,13 @@ def test_pretrain_selects_by_sql_trains_and_resumes(workspace, tmp_path):
     assert catalog.rows("SELECT count(*) AS n FROM checkpoints")[0]["n"] == 1  # resumed at the end: nothing new
     adaln = pretrain(datasets=["demo"], train=tiny, policy={"conditioning": "adaln"})  # a field the flow also takes
     assert catalog.checkpoint(adaln["last"])["conditioning"] == "adaln" and adaln["run_id"] != summary["run_id"]
+    selected = catalog.run_episodes(summary["run_id"])
+    catalog.drop_episodes(catalog.episode_keys("operator_id = 'op-0'"), "edited after the run", "op-0")
+    same = pretrain(data_of=summary["run_id"], train=tiny, run_name="same-data")  # what it drew, before the edit
+    assert catalog.run_episodes(same["run_id"]) == selected and selected["train"]
+    with pytest.raises(ValueError, match="data_of replaces the selection"):
+        pretrain(data_of=summary["run_id"], where="true", train=tiny)
+    catalog.restore_episodes(catalog.episode_keys("operator_id = 'op-0'"), "op-0")
 
     import asyncio
 

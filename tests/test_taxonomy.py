@@ -183,7 +183,7 @@ def test_an_older_catalog_moves_to_the_papers_taxonomy(tmp_path, monkeypatch):
         con.execute("INSERT INTO tasks (name, category) VALUES ('flip the mug', 'articulated'), "
                     "('plates into rack', 'insertion'), ('flipping mugs', 'articulated'), ('fold', 'folding')")
     monkeypatch.undo()
-    assert c.migrate() == [5]
+    assert c.migrate()[0] == 5
     assert c.rows("SELECT name, category, canonical FROM tasks ORDER BY name") == [
         {"name": "flip the mug", "category": "pick-and-place", "canonical": "flip the mug"},
         {"name": "flipping mugs", "category": "pick-and-place", "canonical": "flipping mugs"},

@@ -1,0 +1,22 @@
+"""Idle heads and tails: the steps before the operator starts moving and after they stop, found from the
+commanded actions (absolute joint targets and grippers), so they can be cut from what training reads."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def active_window(actions: np.ndarray, tolerance: float = 0.01, margin: int = 5) -> tuple[int, int]:
+    """Steps [start, stop) from the first action that differs from the first by more than `tolerance` (rad, or
+    gripper fraction) in any dimension to the last that differs from the last, widened by `margin` steps each
+    way. An episode that never moves is all idle: (0, 0)."""
+    actions = np.asarray(actions, dtype=np.float64)
+    if len(actions) == 0:
+        return 0, 0
+    moved_from_start = np.flatnonzero(np.abs(actions - actions[0]).max(axis=1) > tolerance)
+    moved_from_end = np.flatnonzero(np.abs(actions - actions[-1]).max(axis=1) > tolerance)
+    if len(moved_from_start) == 0:
+        return 0, 0
+    start = max(0, int(moved_from_start[0]) - margin)
+    stop = min(len(actions), int(moved_from_end[-1]) + 1 + margin)
+    return start, stop

@@ -1,0 +1,49 @@
+-- Non-destructive dataset editing: dropped episodes, cut step ranges (trims: the cache is not rewritten), the
+-- datasets' frame rate (a merge needs one), and what each training run selected, as it was (reproducible after
+-- later edits). Every edit is also a row of `edits`.
+
+ALTER TABLE episodes ADD COLUMN dropped BOOLEAN DEFAULT false;
+ALTER TABLE episodes ADD COLUMN drop_reason VARCHAR;
+UPDATE episodes SET dropped = false;
+
+ALTER TABLE datasets ADD COLUMN fps DOUBLE DEFAULT 30;
+UPDATE datasets SET fps = 30;
+
+-- Steps [start_step, end_step) of an episode that training does not see (idle heads and tails, bad stretches).
+CREATE TABLE episode_cuts (
+    dataset    VARCHAR NOT NULL,
+    episode_id VARCHAR NOT NULL,
+    start_step INTEGER NOT NULL,
+    end_step   INTEGER NOT NULL,               -- exclusive
+    PRIMARY KEY (dataset, episode_id, start_step)
+);
+
+-- The episode windows a training run drew from, with the labels it saw.
+CREATE TABLE run_episodes (
+    run_id      VARCHAR NOT NULL,
+    split       VARCHAR NOT NULL,              -- train | val
+    dataset     VARCHAR NOT NULL,
+    episode_id  VARCHAR NOT NULL,
+    cache_uri   VARCHAR NOT NULL,
+    num_steps   INTEGER NOT NULL,
+    start_step  INTEGER NOT NULL,
+    stop_step   INTEGER,
+    prompt      VARCHAR,
+    operator_id VARCHAR,
+    subtasks    JSON,
+    part        VARCHAR
+);
+
+-- Usable: not failed, not dropped. `duration_s` is what is left after cuts (`source_duration_s` the whole).
+CREATE OR REPLACE VIEW usable_episodes AS
+    WITH cut AS (
+        SELECT dataset, episode_id, sum(end_step - start_step) AS cut_steps FROM episode_cuts GROUP BY ALL)
+    SELECT e.* REPLACE (CASE WHEN x.cut_steps IS NULL THEN e.duration_s
+                             ELSE e.duration_s * (e.num_steps - x.cut_steps) / e.num_steps END AS duration_s),
+           e.duration_s AS source_duration_s, e.num_steps - coalesce(x.cut_steps, 0) AS kept_steps,
+           coalesce(t.canonical, e.task) AS canonical_task, coalesce(c.category, 'uncategorized') AS category
+    FROM episodes e
+    LEFT JOIN cut x ON x.dataset = e.dataset AND x.episode_id = e.episode_id
+    LEFT JOIN tasks t ON t.name = e.task
+    LEFT JOIN tasks c ON c.name = coalesce(t.canonical, e.task)
+    WHERE e.status <> 'failed' AND NOT e.dropped;
