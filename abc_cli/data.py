@@ -9,7 +9,7 @@ from pathlib import Path
 
 import typer
 
-from abc_cli.output import console, fail, print_rows
+from abc_cli.output import EXIT_SOME_FAILED, console, fail, print_rows
 from abc_core.workspace import Workspace
 from catalog.editing import parse_ranges
 
@@ -148,7 +148,12 @@ def trim(where: str | None = WHERE_OPT, episode: list[str] = EPISODE_OPT,
     if ranges is not None:
         wanted = _edit(lambda: {k: parse_ranges(ranges) for k in keys})
     else:
-        wanted = _idle_cuts(catalog, keys, tolerance)
+        cut = {(r["dataset"], r["episode_id"]) for r in catalog.rows("SELECT DISTINCT dataset, episode_id FROM "
+                                                                     "episode_cuts")}
+        if cut & set(keys):
+            console.print(f"{len(cut & set(keys))} episodes have cuts already and are left as they are "
+                          "(`--undo` first to trim them again)")
+        wanted = _idle_cuts(catalog, [k for k in keys if k not in cut], tolerance)
     if not any(wanted.values()):
         console.print("nothing to cut")
         return
@@ -212,7 +217,9 @@ def split(dataset: str = typer.Argument(..., help="the dataset to split"),
 
     _edit(check_id, "dataset", into)
     catalog = _catalog()
-    keys = _edit(catalog.episode_keys, f"dataset = '{dataset.replace(chr(39), chr(39) * 2)}' AND ({where})")
+    keys = [k for k in _edit(catalog.episode_keys, where) if k[0] == dataset]
+    if not keys:
+        fail(f"no episode of dataset {dataset!r} matches {where!r}")
     console.print(f"moved {_edit(catalog.move_episodes, keys, into, f'{dataset}: {where}')} episodes to {into}")
 
 
@@ -224,3 +231,25 @@ def merge(datasets: list[str] = typer.Argument(..., help="the datasets to merge"
 
     _edit(check_id, "dataset", into)
     console.print(f"moved {_edit(_catalog().merge_datasets, datasets, into)} episodes to {into}")
+
+
+@app.command()
+def check(dataset: str | None = typer.Option(None, "--dataset", "-d", help="default: every dataset"),
+          recheck: bool = typer.Option(False, "--recheck", help="check the episodes checked before again"),
+          limit: int = typer.Option(30, "--limit", help="flagged episodes listed")) -> None:
+    """Quality checks of the indexed episodes (frozen cameras, joint limits, velocity spikes, grippers, idle share;
+    the duration against the task's in the `episode_flags` view). prepare-data runs them too."""
+    from flows.quality import quality
+
+    result = quality(dataset, recheck)
+    console.print(f"checked {result['checked']} episodes, {result['failed']} failed")
+    flagged = _catalog().rows(
+        "SELECT dataset, episode_id, canonical_task AS task, flags, frozen_steps, frozen_camera, out_of_range, "
+        "round(max_joint_speed, 2) AS max_speed, round(idle_fraction, 2) AS idle, round(duration_z, 1) AS duration_z "
+        f"FROM episode_flags WHERE len(flags) > 0 {'AND dataset = ?' if dataset else ''} "
+        "ORDER BY len(flags) DESC, dataset, episode_id LIMIT ?", [*([dataset] if dataset else []), limit])
+    for r in flagged:
+        r["flags"] = ", ".join(r["flags"])
+    print_rows(flagged, title="flagged episodes (`abc sql \"SELECT * FROM episode_flags\"` has them all)")
+    if result["failed"]:
+        fail(f"{result['failed']} episodes could not be checked (`abc status` lists why)", EXIT_SOME_FAILED)

@@ -92,8 +92,8 @@ TASK_OPT = typer.Option(None, "--task", help="task name for every episode (defau
 CATEGORY_OPT = typer.Option(None, "--category", help="ABC task category of the task(s)")
 MAPPING_OPT = typer.Option(None, "--mapping", help="JSON file of format options (LeRobot feature mapping)")
 VAL_OPT = typer.Option(0.1, "--val-fraction", help="share of episodes held out for validation, by id")
-WORKERS_OPT = typer.Option(2, "--workers", "-j", help="episodes encoded at once")
-RUNNER_OPT = typer.Option(Runner.threads, "--runner", help="where episodes are encoded")
+WORKERS_OPT = typer.Option(2, "--workers", "-j", help="episodes read or encoded at once")
+RUNNER_OPT = typer.Option(Runner.threads, "--runner", help="where episodes are read and encoded")
 DASK_OPT = typer.Option(None, "--dask-address", help="a Dask scheduler to use instead of a LocalCluster")
 CACHE_OPT = typer.Option(None, "--cache", help="s3://bucket/prefix to keep the training cache in (AWS_* env "
                          "variables and AWS_ENDPOINT_URL configure the client)")
@@ -119,13 +119,15 @@ def _run_stage(flow, *args) -> None:
 @app.command()
 def ingest(path: Path, format: Format = FORMAT_OPT, dataset: str | None = DATASET_OPT, task: str | None = TASK_OPT,
            category: str | None = CATEGORY_OPT, mapping: Path | None = MAPPING_OPT,
-           val_fraction: float = VAL_OPT) -> None:
+           val_fraction: float = VAL_OPT, workers: int = WORKERS_OPT, runner: Runner = RUNNER_OPT,
+           dask_address: str | None = DASK_OPT) -> None:
     """Record the episodes under PATH in the catalog."""
     _check_paths([path], format)
     options = _options(mapping)
-    from flows.ingest import ingest as flow
+    from flows.ingest import ingest_with
 
-    _run_stage(flow, str(path), format.value, dataset, task, category, options, val_fraction)
+    _run_stage(ingest_with(runner.value, workers, dask_address), str(path), format.value, dataset, task, category,
+               options, val_fraction)
 
 
 @app.command()

@@ -23,7 +23,7 @@ from catalog.taxonomy import Taxonomy, add_task, fill_task_keys
 MIGRATIONS = Path(__file__).parent / "migrations"
 TAXONOMY_MIGRATION = 5
 VIEWS = ("hours_by_task", "hours_by_category", "hours_by_operator", "annotated_hours", "usable_episodes",
-         "task_variants", "checkpoint_scores", "checkpoint_lineage")
+         "task_variants", "episode_flags", "label_maps", "checkpoint_scores", "checkpoint_lineage")
 # DuckDB refuses a read-only and a read-write connection to one file in the same process, and threads of one
 # process (Prefect's thread pool) would otherwise meet that way: connections of this process take turns.
 _PROCESS_LOCK = threading.RLock()
@@ -218,18 +218,29 @@ class Catalog(Taxonomy, Editing):
     # -- episodes ----------------------------------------------------------------------------------------------
     def record_ingested(self, ep: EpisodeRow, category: str | None = None) -> None:
         """Insert or refresh an episode as `ingested`, with its task, operator and subtasks. An episode is one
-        source: a row with the same source URI under another id (an earlier failed read) is replaced."""
+        source: a row with the same source URI under another id (an earlier failed read) is replaced. A re-read
+        of an episode that was read before (it failed a later stage) keeps its curation: the prompt, operator and
+        subtask labels it has now (edits may have changed them), whether it is dropped, and the cuts that still
+        fit it."""
         with self.writer() as con:
+            kept = self._curation(con, ep)
             self._delete_episode(con, ep.dataset, ep.episode_id, ep.source_uri)
+            prompt, operator = (kept["prompt"], kept["operator_id"]) if kept else (ep.prompt, ep.operator_id)
             con.execute(
                 "INSERT INTO episodes (dataset, episode_id, task, operator_id, prompt, collected_at, duration_s, "
-                "num_steps, source_uri, source_format, status) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'ingested')",
-                [ep.dataset, ep.episode_id, ep.task, ep.operator_id, ep.prompt,
+                "num_steps, source_uri, source_format, status, dropped, drop_reason) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'ingested', ?, ?)",
+                [ep.dataset, ep.episode_id, ep.task, operator, prompt,
                  ep.collected_at.replace(tzinfo=None) if ep.collected_at else None, ep.duration_s, ep.num_steps,
-                 ep.source_uri, ep.source_format])
-            if ep.subtasks:
+                 ep.source_uri, ep.source_format, bool(kept and kept["dropped"]), kept and kept["drop_reason"]])
+            subtasks = kept["subtasks"] if kept else ep.subtasks
+            if subtasks:
                 con.executemany("INSERT INTO subtasks VALUES (?, ?, ?, ?, ?)",
-                                [[ep.dataset, ep.episode_id, s, e, label] for s, e, label in ep.subtasks])
+                                [[ep.dataset, ep.episode_id, s, e, label] for s, e, label in subtasks])
+            cuts = [c for c in (kept["cuts"] if kept else ()) if c[1] <= (ep.num_steps or 0)]
+            if cuts:
+                con.executemany("INSERT INTO episode_cuts VALUES (?, ?, ?, ?)",
+                                [[ep.dataset, ep.episode_id, a, b] for a, b in cuts])
             if ep.task:
                 add_task(con, ep.task, category, ep.prompt)
             if ep.operator_id:
@@ -237,12 +248,35 @@ class Catalog(Taxonomy, Editing):
                             [ep.operator_id])
 
     @staticmethod
+    def _curation(con, ep: EpisodeRow) -> dict | None:
+        """What curating the episode put on its row, if it was read before (not a failure at ingest)."""
+        row = con.execute("SELECT prompt, operator_id, dropped, drop_reason FROM episodes WHERE dataset = ? AND "
+                          "episode_id = ? AND source_uri = ? AND (status <> 'failed' OR failed_stage <> 'ingest')",
+                          [ep.dataset, ep.episode_id, ep.source_uri]).fetchone()
+        if row is None:
+            return None
+        key = [ep.dataset, ep.episode_id]
+        return dict(zip(("prompt", "operator_id", "dropped", "drop_reason"), row, strict=True)) | {
+            "subtasks": con.execute("SELECT start_step, end_step, label FROM subtasks WHERE dataset = ? AND "
+                                    "episode_id = ? ORDER BY start_step", key).fetchall(),
+            "cuts": con.execute("SELECT start_step, end_step FROM episode_cuts WHERE dataset = ? AND episode_id = ? "
+                                "ORDER BY start_step", key).fetchall()}
+
+    def source_owners(self, uris: Sequence[str]) -> dict[str, tuple[str, str]]:
+        """Source URI -> (dataset, status) of the episodes that hold those sources."""
+        if not uris:
+            return {}
+        rows = self.rows("SELECT source_uri, dataset, status FROM episodes WHERE source_uri IN "
+                         "(SELECT unnest(?::VARCHAR[]))", [list(uris)])
+        return {r["source_uri"]: (r["dataset"], r["status"]) for r in rows}
+
+    @staticmethod
     def _delete_episode(con, dataset: str, episode_id: str, source_uri: str) -> None:
         ids = [episode_id] + [r for (r,) in con.execute(
             "SELECT episode_id FROM episodes WHERE dataset = ? AND source_uri = ?", [dataset, source_uri]).fetchall()]
         for i in set(ids):
-            con.execute("DELETE FROM subtasks WHERE dataset = ? AND episode_id = ?", [dataset, i])
-            con.execute("DELETE FROM episodes WHERE dataset = ? AND episode_id = ?", [dataset, i])
+            for table in ("subtasks", "episode_cuts", "episode_quality", "episodes"):  # a new read starts afresh
+                con.execute(f"DELETE FROM {table} WHERE dataset = ? AND episode_id = ?", [dataset, i])
 
     def record_failed(self, dataset: str, episode_id: str, source_uri: str, source_format: str, stage: str,
                       error: str, task: str | None = None) -> None:
@@ -341,6 +375,22 @@ class Catalog(Taxonomy, Editing):
             cut = cuts.get((r["dataset"], r["episode_id"]))
             windows += [r | {"start": a, "stop": b} for a, b in kept_windows(r["num_steps"], cut)] if cut else [r]
         return windows
+
+    # -- quality --------------------------------------------------------------------------------------------------
+    def quality_todo(self, dataset: str | None = None, recheck: bool = False) -> list[dict]:
+        """Indexed episodes without a quality check (all of them with `recheck`), of `dataset` or all."""
+        where = "" if recheck else "AND q.episode_id IS NULL"
+        rows = self.rows(f"SELECT e.dataset, e.episode_id, e.cache_uri, e.source_uri, e.source_format FROM episodes e "
+                         f"LEFT JOIN episode_quality q USING (dataset, episode_id) WHERE e.status = 'indexed' "
+                         f"{where} {'AND e.dataset = ?' if dataset else ''} ORDER BY e.dataset, e.episode_id",
+                         [dataset] if dataset else [])
+        return rows
+
+    def record_quality(self, dataset: str, episode_id: str, quality: dict) -> None:
+        with self.writer() as con:
+            con.execute("DELETE FROM episode_quality WHERE dataset = ? AND episode_id = ?", [dataset, episode_id])
+            con.execute(f"INSERT INTO episode_quality (dataset, episode_id, {', '.join(quality)}) VALUES "
+                        f"(?, ?, {', '.join('?' * len(quality))})", [dataset, episode_id, *quality.values()])
 
     # -- training -------------------------------------------------------------------------------------------------
     def record_run(self, run_id: str, kind: str, config: dict, run_dir: str, parent: str | None = None,

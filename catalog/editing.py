@@ -84,9 +84,13 @@ class Editing:
         con.executemany("INSERT INTO edit_keys VALUES (?, ?)", [list(k) for k in keys])
 
     def _update(self, kind: str, keys: Sequence[Key], column: str, value, target: str, by: str | None,
-                extra: str = "", extra_params: Sequence = (), details: dict | None = None) -> int:
-        """Set one column of the episodes, logging each one's former value."""
+                extra: str = "", extra_params: Sequence = (), details: dict | None = None,
+                first: tuple[str, list] | None = None) -> int:
+        """Set one column of the episodes, logging each one's former value; `first`, a statement run before
+        it in the same transaction."""
         with self.writer() as con:
+            if first:
+                con.execute(*first)
             self._keyed(con, keys)
             before = con.execute(f"SELECT e.dataset || '/' || e.episode_id, e.{column} FROM episodes e "
                                  "JOIN edit_keys USING (dataset, episode_id) ORDER BY 1").fetchall()
@@ -113,9 +117,8 @@ class Editing:
     def reassign_operator(self, keys: Sequence[Key], operator: str, target: str, by: str | None = None) -> int:
         if not operator:
             raise EditError("an operator id cannot be empty")
-        with self.writer() as con:
-            con.execute("INSERT INTO operators (operator_id) VALUES (?) ON CONFLICT DO NOTHING", [operator])
-        return self._update("reassign-operator", keys, "operator_id", operator, target, by)
+        return self._update("reassign-operator", keys, "operator_id", operator, target, by, first=(
+            "INSERT INTO operators (operator_id) VALUES (?) ON CONFLICT DO NOTHING", [operator]))
 
     def relabel_subtasks(self, keys: Sequence[Key], old: str, new: str, target: str, by: str | None = None) -> int:
         """Rename a subtask label in the episodes' annotations; returns the segments renamed."""
@@ -150,7 +153,8 @@ class Editing:
             for key, wanted in ranges.items():
                 name, n = f"{key[0]}/{key[1]}", steps.get(key)
                 if n is None:
-                    problems.append(f"{name}: not in the catalog")
+                    problems.append(f"{name}: " + ("no step count (not read yet)" if key in steps else
+                                                   "not in the catalog"))
                     continue
                 taken = sorted(existing.get(key, []))
                 for start, end in wanted:
@@ -169,8 +173,10 @@ class Editing:
             if problems:
                 raise EditError("nothing cut; " + "; ".join(problems))
             con.executemany("INSERT INTO episode_cuts VALUES (?, ?, ?, ?)", rows)
-            record_edit(con, "cut", target, {"cuts": {f"{d}/{e}": [s, t] for d, e, s, t in rows},
-                                             "episodes": len(ranges)}, by or current_user())
+            cuts: dict[str, list[list[int]]] = {}
+            for d, e, start, end in rows:
+                cuts.setdefault(f"{d}/{e}", []).append([start, end])
+            record_edit(con, "cut", target, {"cuts": cuts, "episodes": len(ranges)}, by or current_user())
         return sum(t - s for _, _, s, t in rows)
 
     def uncut(self, keys: Sequence[Key], target: str, by: str | None = None) -> int:
@@ -179,6 +185,8 @@ class Editing:
             self._keyed(con, keys)
             before = con.execute("SELECT c.dataset || '/' || c.episode_id, start_step, end_step FROM episode_cuts c "
                                  "JOIN edit_keys USING (dataset, episode_id) ORDER BY ALL").fetchall()
+            if not before:
+                return 0
             con.execute(f"DELETE FROM episode_cuts USING edit_keys k WHERE {MATCH.format(table='episode_cuts')}")
             record_edit(con, "uncut", target, {"before": [list(b) for b in before], "episodes": len(keys)},
                         by or current_user())
@@ -186,18 +194,23 @@ class Editing:
 
     def move_episodes(self, keys: Sequence[Key], into: str, target: str, by: str | None = None,
                       kind: str = "split") -> int:
-        """Move episodes (their subtasks and cuts) to dataset `into`, created like their own if new. Refused if
-        they come from datasets of different formats or frame rates, or if `into` has an episode of the same id."""
+        """Move episodes (their subtasks, cuts and checks) to dataset `into`, created like their own if new.
+        Refused if they come from datasets of different formats, frame rates or format options (a re-encode reads
+        a dataset's episodes with its options), or if `into` has an episode of the same id."""
         with self.writer() as con:
             self._keyed(con, keys)
             sources = con.execute("SELECT DISTINCT d.name, d.format, d.fps, d.options, d.val_fraction FROM datasets d "
                                   "JOIN edit_keys k ON k.dataset = d.name ORDER BY d.name").fetchall()
             dest = con.execute("SELECT name, format, fps, options, val_fraction FROM datasets WHERE name = ?",
                                [into]).fetchall()
-            kinds = {(f, fps) for _, f, fps, _, _ in sources + dest}
+            if all(name == into for name, *_ in sources):
+                raise EditError(f"the episodes are in {into!r} already")
+            kinds = {(f, fps, options) for _, f, fps, options, _ in sources + dest}
             if len(kinds) > 1:
-                described = ", ".join(f"{n}: {f} at {fps:g} fps" for n, f, fps, _, _ in sources + dest)
-                raise EditError(f"datasets of different formats or frame rates cannot share {into!r} ({described})")
+                described = "; ".join(f"{n}: {f} at {fps:g} fps, options {options}" for n, f, fps, options, _ in
+                                      sources + dest)
+                raise EditError(f"datasets of different formats, frame rates or format options (a LeRobot "
+                                f"feature mapping) cannot share {into!r} ({described})")
             clash = con.execute("SELECT k.dataset || '/' || k.episode_id FROM edit_keys k JOIN episodes e "
                                 "ON e.dataset = ? AND e.episode_id = k.episode_id AND k.dataset <> ? ORDER BY 1",
                                 [into, into]).fetchall()
@@ -210,7 +223,7 @@ class Editing:
                 _, fmt, fps, options, val_fraction = sources[0]
                 con.execute("INSERT INTO datasets (name, format, root_uri, options, val_fraction, fps) "
                             "VALUES (?, ?, NULL, ?, ?, ?)", [into, fmt, options, val_fraction, fps])
-            for table in ("episodes", "subtasks", "episode_cuts"):
+            for table in ("episodes", "subtasks", "episode_cuts", "episode_quality"):
                 con.execute(f"UPDATE {table} SET dataset = ? FROM edit_keys k WHERE {MATCH.format(table=table)}",
                             [into])
             record_edit(con, kind, target, {"into": into, "from": [s[0] for s in sources],
@@ -236,16 +249,17 @@ class Editing:
         with self.writer() as con:
             if con.execute("SELECT 1 FROM run_episodes WHERE run_id = ? LIMIT 1", [run_id]).fetchone():
                 return
-            rows = [[run_id, split, r["dataset"], r["episode_id"], r["cache_uri"], r["num_steps"], r.get("start", 0),
-                     r.get("stop"), r.get("prompt"), r.get("operator_id"), json.dumps(list(r.get("subtasks", ()))),
-                     r.get("part")] for split in ("train", "val") for r in data.get(split, ())]
+            rows = [[run_id, i, split, r["dataset"], r["episode_id"], r["cache_uri"], r["num_steps"],
+                     r.get("start", 0), r.get("stop"), r.get("prompt"), r.get("operator_id"),
+                     json.dumps(list(r.get("subtasks", ()))), r.get("part")]
+                    for split in ("train", "val") for i, r in enumerate(data.get(split, ()))]
             if rows:
-                con.executemany("INSERT INTO run_episodes VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
+                con.executemany("INSERT INTO run_episodes VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
 
     def run_episodes(self, run_id: str) -> dict[str, list[dict]]:
-        """What `record_run_episodes` kept, as `select_episodes` rows: the same data, whatever was edited since."""
-        rows = self.rows("SELECT * FROM run_episodes WHERE run_id = ? ORDER BY split, dataset, episode_id, start_step",
-                         [run_id])
+        """What `record_run_episodes` kept, as `select_episodes` rows in the run's order: the same data, whatever
+        was edited since."""
+        rows = self.rows("SELECT * FROM run_episodes WHERE run_id = ? ORDER BY split, ordinal", [run_id])
         if not rows:
             raise EditError(f"no recorded selection of run {run_id!r}")
         out: dict[str, list[dict]] = {"train": [], "val": []}

@@ -190,14 +190,21 @@ class Taxonomy:
         with self.writer() as con:
             current = dict(con.execute("SELECT name, canonical FROM tasks").fetchall())
             categories = {n for (n,) in con.execute("SELECT name FROM task_categories").fetchall()}
-            problems, targets, category_of = [], {}, {}
+            problems, targets, category_of, lines = [], {}, {}, {}
             for line, r in wanted:
                 if r["task"] not in current:
                     problems.append(f"line {line}: no task {r['task']!r} in the catalog")
                     continue
-                canonical = targets[r["task"]] = r["canonical"] or r["task"]
-                if not r["category"]:
+                if r["task"] in lines:
+                    problems.append(f"lines {lines[r['task']]} and {line}: task {r['task']!r} twice")
                     continue
+                lines[r["task"]] = line
+                canonical = targets[r["task"]] = r["canonical"] or r["task"]
+                if canonical not in current:
+                    problems.append(f"line {line}: no task {canonical!r} in the catalog to count {r['task']!r} as")
+                    continue
+                if not r["category"] or canonical != r["task"] and canonical != current[r["task"]]:
+                    continue  # a moved name's category cell is its old task's: the new task's own row decides
                 if r["category"] not in categories:
                     problems.append(f"line {line}: unknown category {r['category']!r} (one of "
                                     f"{', '.join(sorted(categories))})")
@@ -205,8 +212,8 @@ class Taxonomy:
                     problems.append(f"line {line}: task {canonical!r} given two categories, "
                                     f"{category_of[canonical]!r} and {r['category']!r}")
             final = current | targets
-            problems += [f"{t!r} counts as {c!r}, which counts as {final.get(c)!r}: a task counts as a task of its "
-                         "own" for t, c in sorted(final.items()) if final.get(c) != c]
+            problems += [f"{t!r} counts as {c!r}, which counts as {final[c]!r}: a task counts as a task of its own"
+                         for t, c in sorted(final.items()) if c in final and final[c] != c]
             if problems:
                 raise TaxonomyError(f"{path}: nothing applied; " + "; ".join(problems))
             changed = {"merged": 0, "separated": 0, "categorized": 0}

@@ -13,7 +13,7 @@ from abc_core.formats.source import source_uri
 from abc_core.workspace import Workspace
 from catalog import Catalog
 from flows.outcome import NothingDone, check_done
-from tasks.fanout import fan_out
+from tasks.fanout import fan_out, task_runner
 from tasks.ingest import discover_episodes, ingest_episode
 
 
@@ -41,9 +41,13 @@ def ingest(path: str, format: str = "auto", dataset: str | None = None, task: st
     if category is not None:
         catalog.check_category(category)  # refused before anything is recorded
     catalog.ensure_dataset(dataset, format, source_uri(root), options, val_fraction)
-    done = {r["source_uri"] for r in catalog.episodes(dataset) if r["status"] != "failed"}
-    todo = [u for u in uris if u not in done]
+    owners = catalog.source_owners(uris)
+    elsewhere = sorted({owners[u][0] for u in uris if u in owners and owners[u][0] != dataset})
+    todo = [u for u in uris if u not in owners or owners[u] == (dataset, "failed")]
     logger.info("%s: %d %s episodes found, %d already ingested", dataset, len(uris), format, len(uris) - len(todo))
+    if elsewhere:  # a split or merge moved them: reading them again here would hold them twice
+        logger.info("some sources are episodes of %s (moved there by a split or merge): left there",
+                    ", ".join(elsewhere))
     results = fan_out(ingest_episode, [(str(catalog.path), dataset, format, u, options, task, category)
                                        for u in todo], f"ingest {dataset}")
     failed = [r for r in results if r["status"] == "failed"]
@@ -52,3 +56,8 @@ def ingest(path: str, format: str = "auto", dataset: str | None = None, task: st
     check_done("ingest", len(results) - len(failed) + len(uris) - len(todo), len(failed), dataset)
     return {"dataset": dataset, "format": format, "found": len(uris), "ingested": len(results) - len(failed),
             "skipped": len(uris) - len(todo), "failed": len(failed)}
+
+
+def ingest_with(runner: str = "threads", workers: int = 2, dask_address: str | None = None):
+    """The ingest flow on a chosen task runner (threads, processes, or dask)."""
+    return ingest.with_options(task_runner=task_runner(runner, workers, dask_address))

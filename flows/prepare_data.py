@@ -1,4 +1,5 @@
-"""prepare-data: ingest → re-encode → index, the data half of the DAG, as one flow whose reruns resume."""
+"""prepare-data: ingest → re-encode → index → quality checks, the data half of the DAG, as one flow whose reruns
+resume."""
 
 from __future__ import annotations
 
@@ -6,8 +7,9 @@ from prefect import flow, get_run_logger
 
 from abc_core.workspace import Workspace
 from flows.index import index
-from flows.ingest import ingest
+from flows.ingest import ingest_with
 from flows.outcome import NothingDone
+from flows.quality import quality
 from flows.reencode import reencode_with
 from tasks.summary import publish_summary
 
@@ -31,7 +33,8 @@ def prepare_data(paths: list[str], format: str = "auto", dataset: str | None = N
     ingested, datasets = [], set()
     for p in paths:
         try:
-            ingested.append(ingest(p, format, dataset, task, category, options, val_fraction))
+            ingested.append(ingest_with(runner, workers, dask_address)(p, format, dataset, task, category, options,
+                                                                      val_fraction))
             datasets.add(ingested[-1]["dataset"])
         except NothingDone as e:
             get_run_logger().warning("%s", e)
@@ -40,8 +43,10 @@ def prepare_data(paths: list[str], format: str = "auto", dataset: str | None = N
     encoded = [_stage(reencode_with(runner, workers, dask_address), ds, image_size, workers, cache)
                for ds in datasets]
     indexed = [_stage(index, ds) for ds in datasets]
+    checked = [quality(ds) for ds in datasets]
     summary = publish_summary(str(Workspace.from_env().catalog_path), datasets)
     if not any(r["status"] == "indexed" for r in summary["by_status"]):
         raise NothingDone(f"{', '.join(datasets) or 'no dataset'}: no usable episode ({summary['failures']} "
                           "failed, `abc status` says why)")
-    return {"datasets": datasets, "ingest": ingested, "reencode": encoded, "index": indexed, "summary": summary}
+    return {"datasets": datasets, "ingest": ingested, "reencode": encoded, "index": indexed, "quality": checked,
+            "summary": summary}

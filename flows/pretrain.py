@@ -29,5 +29,9 @@ def pretrain(datasets: list[str] | None = None, where: str | None = None, mixtur
     selection = {"where": where, "datasets": datasets} | ({"data_of": data_of} if data_of else {})
     run_id = run_name or run_id_for("pretrain", preset, policy.conditioning, {
         "selection": selection, "mixture": mixture, "policy": policy.to_json(), "train": train.__dict__})
-    data = recorded_training_data(data_of) if data_of else select_training_data(where, datasets, mixture)
+    if data_of:  # its episode windows, in its order, drawn by its mixture
+        data = recorded_training_data(data_of)
+        mixture = data.pop("mixture")
+    else:
+        data = select_training_data(where, datasets, mixture)
     return run_training("pretrain", run_id, policy, train, data, mixture=mixture, selection=selection, nproc=nproc)

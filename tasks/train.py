@@ -71,8 +71,14 @@ def select_training_data(where: str | None, datasets: list[str] | None,
 
 @task(name="recorded-training-data", cache_policy=NONE)
 def recorded_training_data(run_id: str) -> dict:
-    """The train and val episode windows another run selected, as the catalog recorded them when it started."""
-    data = Catalog(Workspace.from_env().catalog_path).run_episodes(run_id)
+    """The train and val episode windows another run selected, as the catalog recorded them when it started, and
+    the mixture it drew them by."""
+    catalog = Catalog(Workspace.from_env().catalog_path)
+    data = catalog.run_episodes(run_id)
+    try:
+        data["mixture"] = json.loads(catalog.run(run_id)["selection"] or "{}").get("mixture")
+    except KeyError:  # it recorded its selection but stopped before training started
+        data["mixture"] = None
     get_run_logger().info("%s's selection: %d train and %d val episode windows", run_id, len(data["train"]),
                           len(data["val"]))
     return data

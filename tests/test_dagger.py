@@ -119,6 +119,12 @@ def test_the_round_mixture_is_80_10_10_within_2_percent(tmp_path):
     teleop = [p for p in parts if p.part == "interventions"]
     assert all(flags[p.episode_id][p.start:p.stop].all() for p in teleop)  # windows cover exactly the flagged steps
     assert sum(p.steps for p in parts if p.part != "previous") == sum(len(f) for f in flags.values())
+    from dataclasses import replace
+
+    kept = [replace(refs[1], stop=10), replace(refs[1], start=15)]  # the catalog's windows after a 10:15 cut
+    clipped, _ = round_parts([], kept, flags)
+    assert sum(p.steps for p in clipped) == refs[1].num_steps - 5
+    assert all(p.stop <= 10 or p.start >= 15 for p in clipped)
 
 
 @pytest.mark.usefixtures("prefect_harness")

@@ -1,6 +1,7 @@
 """Dataset editing: drop/restore, trims as windows, relabels, reassignments, split and merge, each logged, each
 bad input refused before anything changes; what a run selected stays reproducible after edits."""
 
+import json
 from datetime import datetime
 
 import numpy as np
@@ -63,6 +64,8 @@ def test_bad_choices_are_refused_before_anything_changes(cat):
         cat.episode_keys()
     with pytest.raises(ReadOnlyViolation):  # the predicate goes through the read-only door
         cat.episode_keys("true; DELETE FROM episodes")
+    with pytest.raises(ReadOnlyViolation, match="without file or network access"):
+        cat.episode_keys("EXISTS (SELECT * FROM read_text('/etc/hostname'))")
     with pytest.raises(EditError, match="needs a reason"):
         cat.drop_episodes([("a", "e0")], "", "a/e0")
     assert log(cat) == [] and len(usable(cat)) == 4
@@ -75,12 +78,19 @@ def test_cuts_are_windows_of_the_untouched_cache(cat):
     assert kept_windows(300, [(250, 300), (0, 45)]) == [(45, 250)]
     assert kept_windows(300, [(100, 120)]) == [(0, 100), (120, 300)]
     assert cat.cut_steps({("a", "e0"): [(0, 45), (250, None)], ("a", "e1"): [(100, 130)]}, "trim") == 45 + 50 + 30
+    logged = json.loads(cat.rows("SELECT details FROM edits WHERE kind = 'cut'")[0]["details"])
+    assert logged["cuts"] == {"a/e0": [[0, 45], [250, 300]], "a/e1": [[100, 130]]}
     windows = [(r["episode_id"], r.get("start", 0), r.get("stop")) for r in cat.select_episodes(datasets=["a"])]
     assert windows == [("e0", 45, 250), ("e1", 0, 100), ("e1", 130, 300), ("e2", 0, None)]
     e0 = usable(cat)[0]
     assert (e0["kept_steps"], e0["duration_s"]) == (205, pytest.approx(205 / 30))
     assert cat.rows("SELECT hours FROM hours_by_task")[0]["hours"] == pytest.approx((4 * 300 - 125) / 30 / 3600)
     assert cat.rows("SELECT num_steps FROM episodes WHERE episode_id = 'e0'") == [{"num_steps": 300}]
+    # subtask time counts only what the cuts leave: e1's grasp (100:300) lost 30 steps
+    assert cat.rows("SELECT label, steps FROM label_maps WHERE dataset = 'a' AND kind = 'subtask' ORDER BY label") == [
+        {"label": "grasp", "steps": 3 * 200 - 50 - 30}, {"label": "reach", "steps": 3 * 100 - 45}]
+    annotated = cat.rows("SELECT hours, subtask_hours FROM annotated_hours")[0]
+    assert annotated["subtask_hours"] == pytest.approx(annotated["hours"])  # the subtasks cover every kept step
 
 
 @pytest.mark.parametrize("cuts, message", [
@@ -117,14 +127,22 @@ def test_relabel_and_reassign_keep_what_they_replaced(cat):
 
 
 def test_split_and_merge_datasets(cat):
+    cat.cut_steps({("a", "e0"): [(0, 10)]}, "a/e0")
+    cat.record_quality("a", "e0", {"frozen_steps": 0, "frozen_camera": None, "out_of_range": 0, "max_joint_speed": 1.0,
+                                   "speed_spikes": 0, "gripper_min": 0.0, "gripper_max": 1.0, "idle_fraction": 0.0,
+                                   "flags": []})
     assert cat.move_episodes(cat.episode_keys("dataset = 'a' AND operator_id = 'op-0'"), "a-op0", "split") == 2
+    assert cat.rows("SELECT dataset FROM episode_cuts") == cat.rows("SELECT dataset FROM episode_quality") == [
+        {"dataset": "a-op0"}]  # its cuts and checks went with it
+    with pytest.raises(EditError, match="in 'a-op0' already"):
+        cat.move_episodes([("a-op0", "e0")], "a-op0", "again")
     assert cat.rows("SELECT dataset, count(*) AS n FROM episodes GROUP BY ALL ORDER BY ALL") == [
         {"dataset": "a", "n": 1}, {"dataset": "a-op0", "n": 2}, {"dataset": "b", "n": 1}]
     assert cat.rows("SELECT count(*) AS n FROM subtasks WHERE dataset = 'a-op0'") == [{"n": 4}]
     assert cat.dataset("a-op0")["format"] == "recorder"
     assert cat.merge_datasets(["a", "b"], "ab") == 2
     assert [r["dataset"] for r in cat.select_episodes()] == ["a-op0", "a-op0", "ab", "ab"]
-    assert [k for k, _ in log(cat)] == ["split", "merge"]
+    assert [k for k, _ in log(cat)] == ["cut", "split", "merge"]
 
 
 def test_merges_that_would_mix_rates_or_repeat_ids_are_refused(cat):
@@ -134,7 +152,7 @@ def test_merges_that_would_mix_rates_or_repeat_ids_are_refused(cat):
         cat.merge_datasets(["a", "c"], "ac")
     with cat.writer() as con:
         con.execute("UPDATE datasets SET fps = 50 WHERE name = 'b'")
-    with pytest.raises(EditError, match="different formats or frame rates cannot share 'ab' .*b: recorder at 50 fps"):
+    with pytest.raises(EditError, match="frame rates or format options .* cannot share 'ab' .*b: recorder at 50 fps"):
         cat.merge_datasets(["a", "b"], "ab")
     with pytest.raises(EditError, match="no dataset 'zz'"):
         cat.merge_datasets(["a", "zz"], "az")
@@ -142,16 +160,20 @@ def test_merges_that_would_mix_rates_or_repeat_ids_are_refused(cat):
 
 
 def test_a_runs_selection_survives_later_edits(cat):
-    data = {"train": cat.select_episodes(split="train"), "val": []}
+    cat.cut_steps({("a", "e1"): [(100, 130)]}, "a/e1")
+    data = {"train": cat.select_episodes(split="train")[::-1], "val": []}  # in the order the run listed them
     cat.record_run_episodes("run-1", data)
     cat.drop_episodes([("a", "e0")], "bad", "a/e0")
     cat.relabel_prompts([("a", "e1")], "other", "a/e1")
+    cat.uncut([("a", "e1")], "a/e1")
     cat.cut_steps({("a", "e2"): [(0, 10)]}, "a/e2")
     cat.record_run_episodes("run-1", {"train": cat.select_episodes(split="train")})  # a resume keeps the first
+    fields = ("episode_id", "prompt", "subtasks", "start", "stop")
     kept = cat.run_episodes("run-1")
-    assert [{k: r[k] for k in ("episode_id", "prompt", "subtasks")} for r in kept["train"]] == [
-        {k: r[k] for k in ("episode_id", "prompt", "subtasks")} for r in data["train"]]
-    assert all(r["start"] == 0 and r["stop"] is None for r in kept["train"])
+    assert [{k: r[k] for k in fields} for r in kept["train"]] == [
+        {k: r.get(k, {"start": 0}.get(k)) for k in fields} for r in data["train"]]
+    assert [(r["episode_id"], r["start"], r["stop"]) for r in kept["train"] if r["episode_id"] == "e1"] == [
+        ("e1", 130, 300), ("e1", 0, 100)]
     with pytest.raises(EditError, match="no recorded selection of run 'run-2'"):
         cat.run_episodes("run-2")
 
@@ -163,6 +185,37 @@ def test_active_window_finds_idle_heads_and_tails():
     assert active_window(actions, 0.01, margin=0) == (31, 79)  # step 79 is already at the final 0.5
     assert active_window(actions, 0.01, margin=5) == (26, 84)
     assert active_window(np.zeros((50, 14))) == (0, 0)
+    moves_back = np.zeros((10, 14))  # away from the start once, and every step still near the end
+    moves_back[3, 0], moves_back[-1, 0] = 0.017, 0.008
+    assert active_window(moves_back, 0.01, margin=0) == (3, 4)
+
+
+def test_reingest_keeps_curation_and_a_moved_source_stays_moved(cat):
+    cat.drop_episodes([("a", "e0")], "bad", "a/e0")
+    cat.relabel_prompts([("a", "e0")], "other", "a/e0")
+    cat.relabel_subtasks([("a", "e0")], "grasp", "grip", "a/e0")
+    cat.cut_steps({("a", "e0"): [(0, 10), (290, None)]}, "a/e0")
+    cat.record_failed("a", "e0", "file:///a/e0", "recorder", "quality", "e0: the cache went bad")
+    cat.record_ingested(EpisodeRow("a", "e0", "pick", "op-0", "pick it", None, 9.5, 295, "file:///a/e0", "recorder",
+                                   SUBTASKS))  # read again, now 295 steps long
+    row = cat.rows("SELECT status, prompt, dropped, drop_reason FROM episodes WHERE episode_id = 'e0'")[0]
+    assert row == {"status": "ingested", "prompt": "other", "dropped": True, "drop_reason": "bad"}
+    assert cat.rows("SELECT label FROM subtasks WHERE episode_id = 'e0' ORDER BY start_step") == [
+        {"label": "reach"}, {"label": "grip"}]
+    assert cat.rows("SELECT start_step, end_step FROM episode_cuts") == [{"start_step": 0, "end_step": 10}]
+    cat.move_episodes([("a", "e1")], "z", "a/e1")
+    assert cat.source_owners(["file:///a/e1", "file:///a/e2", "file:///nowhere"]) == {
+        "file:///a/e1": ("z", "indexed"), "file:///a/e2": ("a", "indexed")}
+
+
+def test_flags_list_episodes_without_a_task(cat):
+    cat.record_ingested(EpisodeRow("a", "e9", None, None, None, None, 1.0, 30, "file:///a/e9", "recorder"))
+    cat.record_encoded("a", "e9", "/cache/a/e9", 10, "train")
+    cat.record_indexed("a", ["e9"])
+    cat.record_quality("a", "e9", {"frozen_steps": 9, "frozen_camera": "top", "out_of_range": 0, "max_joint_speed": 1.0,
+                                   "speed_spikes": 0, "gripper_min": 0.0, "gripper_max": 1.0, "idle_fraction": 0.0,
+                                   "flags": ["frozen camera"]})
+    assert cat.rows("SELECT flags FROM episode_flags WHERE episode_id = 'e9'") == [{"flags": ["frozen camera"]}]
 
 
 @pytest.mark.usefixtures("prefect_harness")
@@ -191,6 +244,8 @@ def test_cli_edits_on_a_prepared_dataset(workspace, tmp_path, monkeypatch):
                                                if c["episode_id"] == row["episode_id"]]) == [(start, stop)]
     idle = [(c["start_step"], c["end_step"]) for c in cuts if c["episode_id"] == "idle01"]
     assert idle == [(0, 8), (35, 40)]  # 13 idle steps and 10, less the 5-step margins
+    again = runner.invoke(app, ["data", "trim", "--idle", "--where", "dataset = 'demo'"])
+    assert again.exit_code == 0 and f"{len({c['episode_id'] for c in cuts})} episodes have cuts already" in again.output
     overlap = runner.invoke(app, ["data", "trim", "--episode", "demo/idle01", "--ranges", "0:3"])
     assert overlap.exit_code == 2 and "nothing cut" in overlap.output and "overlap the cut 0:" in overlap.output
     unknown = runner.invoke(app, ["data", "drop", "--episode", "demo/nope", "--reason", "x"])
@@ -209,3 +264,5 @@ def test_cli_edits_on_a_prepared_dataset(workspace, tmp_path, monkeypatch):
     assert first not in {r["episode_id"] for r in rows}
     assert [r["kind"] for r in catalog.rows("SELECT kind FROM edits ORDER BY edit_id")] == [
         "cut", "drop", "relabel-prompt", "split"]
+    prepare_data([str(tmp_path / "raw")], "recorder", "demo", val_fraction=0.0, image_size=96)  # a rerun
+    assert catalog.rows("SELECT dataset FROM episodes WHERE episode_id = 'idle01'") == [{"dataset": "idle"}]

@@ -141,10 +141,9 @@ def test_task_map_round_trip(cat, tmp_path):
         "fold the towel": "folding", "sort the legos into the containers": "tool-use",
         "sorting legos into containers": "sorting"}
     assert cat.read_task_map(path) == {"merged": 0, "separated": 0, "categorized": 0}  # idempotent
-    rows[0]["canonical"] = "sorting legos into containers"
-    rows[0]["category"] = "sorting"
-    write_map(path, rows)
-    assert cat.read_task_map(path)["merged"] == 1
+    rows[0]["canonical"] = "sorting legos into containers"  # only the canonical cell edited: the category cell
+    write_map(path, rows)  # still says the old task's, folding, and the new task's own row keeps "sorting"
+    assert cat.read_task_map(path) == {"merged": 1, "separated": 0, "categorized": 0}
     assert cat.rows("SELECT count(*) AS n FROM hours_by_task") == [{"n": 2}]
 
 
@@ -156,12 +155,19 @@ def test_a_bad_task_map_applies_nothing(cat, tmp_path):
     before = cat.task_variants()
     bad = [({"task": "fold the towel", "canonical": "", "category": "origami"}, "unknown category 'origami'"),
            ({"task": "fold a towel!", "canonical": "", "category": "folding"}, "line 2: no task 'fold a towel!'"),
-           ({"task": "fold the towel", "canonical": "sorting legos into containers", "category": "folding"},
-            "given two categories, 'folding' and 'sorting'")]
+           ({"task": "fold the towel", "canonical": "fold towels", "category": "folding"},
+            "line 2: no task 'fold towels' in the catalog to count 'fold the towel' as"),
+           ({"task": "sorting legos into containers", "canonical": "", "category": "folding"},
+            "lines 2 and 3: task 'sorting legos into containers' twice")]
     for row, message in bad:
         write_map(path, [row, {"task": "sorting legos into containers", "canonical": "", "category": "sorting"}])
         with pytest.raises(TaxonomyError, match=message):
             cat.read_task_map(path)
+    write_map(path, [{"task": "fold the towel", "canonical": "", "category": "folding"},
+                     {"task": "sorting legos into containers", "canonical": "", "category": "sorting"},
+                     {"task": "sorting legos into containers", "canonical": "", "category": "tool-use"}])
+    with pytest.raises(TaxonomyError, match="lines 3 and 4"):
+        cat.read_task_map(path)
     write_map(path, [{"task": "sorting legos into containers", "canonical": "fold the towel", "category": ""},
                      {"task": "fold the towel", "canonical": "sorting legos into containers", "category": ""}])
     with pytest.raises(TaxonomyError, match="a task counts as a task of its own"):

@@ -16,6 +16,7 @@ from safetensors.torch import load_file
 
 from abc_core.data.dataset import EpisodeRef
 from abc_core.data.norm import compute_norm_stats
+from abc_core.eval.sim import checkpoint_policy
 from abc_core.formats import recorder, synthetic
 from abc_core.formats.source import source_uri
 from abc_core.models.dit import HeadConfig
@@ -90,6 +91,13 @@ def test_a_run_records_checkpoints_metrics_and_curves(tmp_path, cache):
     assert any((run_dir / "tensorboard").iterdir())
     ckpt = load_checkpoint(run_dir / "checkpoints" / "step_0000006")
     assert ckpt.policy.config == MICRO and ckpt.meta["step"] == 6
+    refs, _ = cache  # the vocabularies it was conditioned on, frozen with it
+    assert ckpt.meta["labels"]["operators"] == {op: sum(r.num_steps for r in refs if r.operator_id == op)
+                                                 for op in sorted({r.operator_id for r in refs})}
+    assert set(ckpt.meta["labels"]["subtasks"]) == {s[2] for r in refs for s in r.subtasks}
+    with pytest.raises(ValueError, match="operator 'op-7' is not one checkpoint .* was trained with; it knows 'op-0'"):
+        checkpoint_policy(run_dir / "checkpoints" / "step_0000006", operator="op-7")
+    checkpoint_policy(run_dir / "checkpoints" / "step_0000006", operator="op-0", subtask="grasp")
     assert not (run_dir / "checkpoints" / "step_0000003" / "trainer.pt").exists()  # only the newest resumes
 
 
@@ -192,6 +200,9 @@ def test_finetune_starts_from_the_parent_and_records_lineage(tmp_path, cache):
     catalog = Catalog(tmp_path / "catalog.duckdb")
     lineage = catalog.rows("SELECT ancestor FROM checkpoint_lineage WHERE checkpoint_id = 'child/step_0000003'")
     assert [r["ancestor"] for r in lineage] == ["base/step_0000003"]
+    parent_labels = load_checkpoint(parent_dir).meta["labels"]
+    child_labels = load_checkpoint(tmp_path / "child" / "checkpoints" / "step_0000003").meta["labels"]
+    assert child_labels["operators"] == {op: 2 * n for op, n in parent_labels["operators"].items()}  # it knows both
     before, after = weights(tmp_path / "base", 3), weights(tmp_path / "child", 3)
     moved = max((after[k] - before[k]).abs().max().item() for k in before)
     assert 0 < moved < 1e-3  # it started from the parent's weights and moved a little at lr 1e-5

@@ -33,10 +33,12 @@ def round_parts(previous: list[EpisodeRef], round_refs: list[EpisodeRef], flags:
     else:
         parts = [replace(r, part="previous") for r in previous]
         earlier = {"previous": WEIGHTS["previous"]}
-    for ref in round_refs:
+    for ref in round_refs:  # each run of flags, clipped to the window the catalog keeps (an edit's cuts)
         episode_flags = flags[ref.episode_id]
+        lo, hi = ref.start, ref.num_steps if ref.stop is None else ref.stop
         for part, value in (("interventions", True), ("rest", False)):
-            parts += [replace(ref, part=part, start=a, stop=b) for a, b in runs(episode_flags, value)]
+            parts += [replace(ref, part=part, start=max(a, lo), stop=min(b, hi))
+                      for a, b in runs(episode_flags, value) if max(a, lo) < min(b, hi)]
     present = {p.part for p in parts}
     weights = {k: v for k, v in (earlier | {k: WEIGHTS[k] for k in ("interventions", "rest")}).items()
                if k in present}

@@ -18,5 +18,7 @@ def active_window(actions: np.ndarray, tolerance: float = 0.01, margin: int = 5)
     if len(moved_from_start) == 0:
         return 0, 0
     start = max(0, int(moved_from_start[0]) - margin)
-    stop = min(len(actions), int(moved_from_end[-1]) + 1 + margin)
+    # it moves away from its start; if every step is still near the last one, the motion ends where it starts
+    last = int(moved_from_end[-1]) if len(moved_from_end) else int(moved_from_start[-1])
+    stop = min(len(actions), max(last + 1 + margin, start + 1))
     return start, stop

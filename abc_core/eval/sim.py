@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from abc_core.data.labels import check_labels
 from abc_core.eval.runner import ChunkingPolicy, Policy, Timings, run_episode
 from abc_core.sim.env import RolloutVideo, SimEnv, StepInfo, make_env
 from abc_core.sim.experts import Driver, expert_for, style
@@ -169,6 +170,7 @@ def checkpoint_policy(checkpoint: str | Path, prefix: int = 1, horizon: int = 8,
     from abc_core.train.checkpoint import load_checkpoint
 
     loaded = load_checkpoint(checkpoint)
+    check_labels(loaded.meta.get("labels"), operator, subtask, f"checkpoint {checkpoint}")
 
     def make(env: SimEnv) -> ChunkingPolicy:
         return ChunkingPolicy(loaded.policy, loaded.norm, env.task.prompt, prefix=prefix, horizon=horizon,

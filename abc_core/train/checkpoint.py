@@ -3,7 +3,8 @@
     <run_dir>/checkpoints/step_<step>/
         model.safetensors   the policy's weights, as the optimizer trained them (what a resume continues)
         ema.safetensors     their moving average, where the run keeps one (what evaluation and serving load)
-        config.json         policy config, run id, step, parent, metrics at this step
+        config.json         policy config, run id, step, parent, metrics at this step, and the operator and
+                            subtask vocabularies it was conditioned on ("labels": abc_core.data.labels)
         norm_stats.json     the normalization the policy was trained with (what the runner must use)
         trainer.pt          optimizer, scheduler, RNG states and data position: exact resume
         vocab.json merges.txt   the CLIP tokenizer, when the text encoder is CLIP's

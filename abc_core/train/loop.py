@@ -34,6 +34,7 @@ from tqdm import tqdm
 from abc_core import layout
 from abc_core.data.augment import AugmentConfig
 from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef, environment_stats
+from abc_core.data.labels import label_vocabulary
 from abc_core.data.mixture import MixtureSampler, normalize_weights
 from abc_core.data.norm import STD_FLOOR, NormStats, Stats
 from abc_core.models.policy import ABCPolicy, build_policy
@@ -282,6 +283,19 @@ class Trainer:
         self.threads = training_threads(self.cfg)
 
     # -- state --------------------------------------------------------------------------------------------------
+    def _labels(self, resume: Path | None) -> dict:
+        """The operators and subtasks the policy is conditioned on: a resumed run's own, else its training
+        episodes' added to its parent checkpoint's."""
+        if resume is not None:
+            kept = json.loads((resume / "config.json").read_text()).get("labels")
+            if kept is not None:
+                return kept
+        parent = None
+        if self.job.init_from:
+            config = Path(self.job.init_from) / "config.json"
+            parent = json.loads(config.read_text()).get("labels") if config.is_file() else None
+        return label_vocabulary(self.job.train_episodes, parent)
+
     def _build(self) -> None:
         cfg, job = self.cfg, self.job
         torch.manual_seed(cfg.seed)
@@ -295,6 +309,7 @@ class Trainer:
                 "max_prefix", "prefix_noise", "time_alpha", "flow_draws", "p_operator", "p_subtask", "p_drop_proprio")})
         else:
             policy = build_policy(job.policy)
+        self.labels = self._labels(resume)
         self.policy = policy.to(self.device)
         self.policy.text.requires_grad_(not cfg.freeze_text)
         self.ema = None
@@ -524,7 +539,7 @@ class Trainer:
                    "rng": states, "cpu_s": self.cpu_s}
         meta = {"run_id": job.run_id, "step": self.step, "parent": job.parent, "metrics": metrics,
                 "ema_decay": self.cfg.ema_decay,
-                "mixture": job.mixture, "kind": job.kind}
+                "mixture": job.mixture, "kind": job.kind, "labels": self.labels}
         save_checkpoint(folder, self.policy, meta, Path(job.norm_stats), trainer,
                         vocabulary_from=Path(job.init_from) if job.init_from else None,
                         ema=self.ema.module if self.ema is not None else None)

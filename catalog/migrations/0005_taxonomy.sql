@@ -57,26 +57,3 @@ CREATE OR REPLACE VIEW hours_by_category AS
            count(*) AS episodes, sum(duration_s) / 3600 AS hours
     FROM usable_episodes LEFT JOIN task_categories k ON k.name = category
     GROUP BY category ORDER BY hours DESC, category;
-
-CREATE OR REPLACE VIEW annotated_hours AS
-    WITH per_episode AS (
-        SELECT e.dataset, e.episode_id, e.canonical_task AS task, e.duration_s,
-               count(s.label) AS n_subtasks, coalesce(sum(s.end_step - s.start_step), 0) / 30.0 AS covered_s
-        FROM usable_episodes e
-        LEFT JOIN subtasks s ON s.dataset = e.dataset AND s.episode_id = e.episode_id
-        GROUP BY ALL
-    )
-    SELECT task, count(*) AS episodes, count(*) FILTER (n_subtasks > 0) AS annotated_episodes,
-           sum(duration_s) / 3600 AS hours,
-           coalesce(sum(duration_s) FILTER (n_subtasks > 0), 0) / 3600 AS annotated_hours,
-           sum(covered_s) / 3600 AS subtask_hours
-    FROM per_episode GROUP BY task ORDER BY hours DESC, task;
-
--- Every task name the data uses, the canonical task it counts as and who decided that, with its data.
-CREATE VIEW task_variants AS
-    SELECT t.canonical, c.category, t.name AS variant, t.merged_by, count(e.episode_id) AS episodes,
-           coalesce(sum(e.duration_s), 0) / 3600 AS hours
-    FROM tasks t
-    LEFT JOIN tasks c ON c.name = t.canonical
-    LEFT JOIN episodes e ON e.task = t.name AND e.status <> 'failed'
-    GROUP BY ALL ORDER BY t.canonical, episodes DESC, variant;

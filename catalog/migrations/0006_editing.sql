@@ -21,6 +21,7 @@ CREATE TABLE episode_cuts (
 -- The episode windows a training run drew from, with the labels it saw.
 CREATE TABLE run_episodes (
     run_id      VARCHAR NOT NULL,
+    ordinal     INTEGER NOT NULL,              -- its place in the run's list (the order the sampler indexes)
     split       VARCHAR NOT NULL,              -- train | val
     dataset     VARCHAR NOT NULL,
     episode_id  VARCHAR NOT NULL,
@@ -47,3 +48,36 @@ CREATE OR REPLACE VIEW usable_episodes AS
     LEFT JOIN tasks t ON t.name = e.task
     LEFT JOIN tasks c ON c.name = coalesce(t.canonical, e.task)
     WHERE e.status <> 'failed' AND NOT e.dropped;
+
+-- Subtask segments with the steps of them that cuts leave.
+CREATE VIEW kept_subtasks AS
+    SELECT s.dataset, s.episode_id, s.start_step, s.end_step, s.label,
+           s.end_step - s.start_step - coalesce(sum(greatest(0, least(s.end_step, c.end_step)
+                                                          - greatest(s.start_step, c.start_step)))
+                                                FILTER (WHERE c.start_step IS NOT NULL), 0) AS kept_steps
+    FROM subtasks s
+    LEFT JOIN episode_cuts c ON c.dataset = s.dataset AND c.episode_id = s.episode_id
+    GROUP BY s.dataset, s.episode_id, s.start_step, s.end_step, s.label;
+
+CREATE OR REPLACE VIEW annotated_hours AS
+    WITH per_episode AS (
+        SELECT e.dataset, e.episode_id, e.canonical_task AS task, e.duration_s,
+               count(s.label) FILTER (s.kept_steps > 0) AS n_subtasks,
+               coalesce(sum(s.kept_steps * e.source_duration_s / e.num_steps), 0) AS covered_s
+        FROM usable_episodes e
+        LEFT JOIN kept_subtasks s ON s.dataset = e.dataset AND s.episode_id = e.episode_id
+        GROUP BY ALL
+    )
+    SELECT task, count(*) AS episodes, count(*) FILTER (n_subtasks > 0) AS annotated_episodes,
+           sum(duration_s) / 3600 AS hours,
+           coalesce(sum(duration_s) FILTER (n_subtasks > 0), 0) / 3600 AS annotated_hours,
+           sum(covered_s) / 3600 AS subtask_hours
+    FROM per_episode GROUP BY task ORDER BY hours DESC, task;
+
+CREATE OR REPLACE VIEW task_variants AS
+    SELECT t.canonical, c.category, t.name AS variant, t.merged_by, count(e.episode_id) AS episodes,
+           coalesce(sum(e.duration_s), 0) / 3600 AS hours
+    FROM tasks t
+    LEFT JOIN tasks c ON c.name = t.canonical
+    LEFT JOIN usable_episodes e ON e.task = t.name
+    GROUP BY ALL ORDER BY t.canonical, episodes DESC, variant;
