@@ -15,6 +15,7 @@ from abc_cli.data import app as data_app
 from abc_cli.evaluation import real_eval as real_eval_app
 from abc_cli.evaluation import report as report_app
 from abc_cli.evaluation import sim_eval as sim_eval_command
+from abc_cli.export import app as export_app
 from abc_cli.output import EXIT_NOTHING_DONE, EXIT_SOME_FAILED, console, fail, print_rows, print_table
 from abc_cli.settings import config_options
 from abc_cli.sim import app as sim_app
@@ -32,6 +33,7 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False)
 app.add_typer(sim_app, name="sim")
 app.add_typer(data_app, name="data")
+app.add_typer(export_app, name="export")
 app.add_typer(real_eval_app, name="real-eval")
 app.add_typer(report_app, name="report")
 app.command("sim-eval")(sim_eval_command)

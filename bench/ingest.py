@@ -3,9 +3,10 @@
 How fast do many small episodes go through the data stages? `--episodes` synthetic recorder episodes (three
 160×120 cameras, `--seconds` long each) are written once; then, for each runner (threads with 1 and 2 workers,
 2 processes, a Dask LocalCluster of 2 processes), a fresh workspace ingests them and re-encodes them through the
-same flows `abc prepare-data --runner R --workers N` runs, and index and the quality checks follow. Printed per
-runner and stage: wall time, episodes/s and hours of data/s, measured in one run side by side, with the
-machine's load at start and end.
+same flows `abc prepare-data --runner R --workers N` runs, and index and the quality checks follow (after one
+untimed warm-up on two episodes: Prefect's temporary server, the imports). Printed per runner and stage: wall
+time, episodes/s and hours of data/s, measured in one run side by side, with the machine's load at start and
+end. A process pool or Dask pays its workers' start (and their imports) in every stage it runs.
 """
 
 from __future__ import annotations
@@ -61,6 +62,8 @@ def main() -> None:
         from catalog import Catalog
 
         synthetic.write_dataset(root / "raw", episodes=args.episodes, seconds=args.seconds)
+        synthetic.write_dataset(root / "warm-up", episodes=2, seconds=args.seconds)
+        run(CONFIGS[0], root / "warm-up", root / "warm-up-home")  # Prefect's server, imports, the station model
         results = {}
         for config in CONFIGS:
             home = root / f"{config[0]}-{config[1]}"
