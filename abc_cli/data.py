@@ -253,3 +253,46 @@ def check(dataset: str | None = typer.Option(None, "--dataset", "-d", help="defa
     print_rows(flagged, title="flagged episodes (`abc sql \"SELECT * FROM episode_flags\"` has them all)")
     if result["failed"]:
         fail(f"{result['failed']} episodes could not be checked (`abc status` lists why)", EXIT_SOME_FAILED)
+
+
+def view(episode: list[str] = typer.Argument(None, help="DATASET/EPISODE_ID ..."),
+         where: str | None = WHERE_OPT,
+         out: Path | None = typer.Option(None, "--out", "-o", help="the .rrd file (default: $ABC_HOME/views/...)"),
+         spawn: bool = typer.Option(False, "--spawn", help="open the Rerun viewer instead of (or beside) a file")):
+    """Episodes as a Rerun recording: cameras, joint states and actions, subtasks, cuts, interventions, quality."""
+    import numpy as np
+
+    try:
+        from abc_core.data.view import ViewEpisode, write_recording
+    except ImportError:
+        fail("abc view needs the Rerun SDK: pip install -e '.[view]'")
+    from abc_core.formats.source import source_path
+
+    catalog, keys, _ = _chosen(where, episode or [])
+    rows = {(r["dataset"], r["episode_id"]): r for r in catalog.rows(
+        "SELECT dataset, episode_id, cache_uri, prompt, source_uri, source_format FROM episodes "
+        "WHERE cache_uri IS NOT NULL")}
+    missing = [f"{d}/{e}" for d, e in keys if (d, e) not in rows]
+    if missing:
+        fail(f"no training cache for {', '.join(missing[:20])} yet (`abc reencode` writes it)")
+    quality = {(r["dataset"], r["episode_id"]): r for r in catalog.rows("SELECT * FROM episode_quality")}
+    episodes = []
+    for key in keys:
+        row = rows[key]
+        subtasks = catalog.rows("SELECT start_step, end_step, label FROM subtasks WHERE dataset = ? AND "
+                                "episode_id = ? ORDER BY start_step", list(key))
+        cuts = catalog.rows("SELECT start_step, end_step FROM episode_cuts WHERE dataset = ? AND episode_id = ?",
+                            list(key))
+        flags = None
+        if row["source_format"] == "recorder":  # DAgger rollouts record who had control per step
+            found = source_path(row["source_uri"])[0] / "interventions.npy"
+            flags = np.load(found) if found.is_file() else None
+        q = {k: v for k, v in quality.get(key, {}).items() if k not in ("dataset", "episode_id")}
+        episodes.append(ViewEpisode(row["cache_uri"], *key, row["prompt"] or "",
+                                    tuple((s["start_step"], s["end_step"], s["label"]) for s in subtasks),
+                                    tuple((c["start_step"], c["end_step"]) for c in cuts), flags, q))
+    if out is None and not spawn:
+        name = keys[0][1] if len(keys) == 1 else f"{len(keys)}-episodes"
+        out = Workspace.from_env().root / "views" / f"{keys[0][0]}-{name}.rrd"
+    write_recording(episodes, out, spawn)
+    console.print(f"{len(episodes)} episodes" + (f" in {out}" if out else "") + (" (viewer spawned)" if spawn else ""))

@@ -12,6 +12,7 @@ from pathlib import Path
 import typer
 
 from abc_cli.data import app as data_app
+from abc_cli.data import view as view_command
 from abc_cli.evaluation import real_eval as real_eval_app
 from abc_cli.evaluation import report as report_app
 from abc_cli.evaluation import sim_eval as sim_eval_command
@@ -37,6 +38,7 @@ app.add_typer(export_app, name="export")
 app.add_typer(real_eval_app, name="real-eval")
 app.add_typer(report_app, name="report")
 app.command("sim-eval")(sim_eval_command)
+app.command("view")(view_command)
 
 
 @app.callback()
