@@ -228,11 +228,12 @@ class Catalog(Taxonomy, Editing):
             prompt, operator = (kept["prompt"], kept["operator_id"]) if kept else (ep.prompt, ep.operator_id)
             con.execute(
                 "INSERT INTO episodes (dataset, episode_id, task, operator_id, prompt, collected_at, duration_s, "
-                "num_steps, source_uri, source_format, status, dropped, drop_reason) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'ingested', ?, ?)",
+                "num_steps, source_uri, source_format, status, dropped, drop_reason, ingested_as) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'ingested', ?, ?, ?)",
                 [ep.dataset, ep.episode_id, ep.task, operator, prompt,
                  ep.collected_at.replace(tzinfo=None) if ep.collected_at else None, ep.duration_s, ep.num_steps,
-                 ep.source_uri, ep.source_format, bool(kept and kept["dropped"]), kept and kept["drop_reason"]])
+                 ep.source_uri, ep.source_format, bool(kept and kept["dropped"]), kept and kept["drop_reason"],
+                 ep.dataset])
             subtasks = kept["subtasks"] if kept else ep.subtasks
             if subtasks:
                 con.executemany("INSERT INTO subtasks VALUES (?, ?, ?, ?, ?)",
@@ -262,12 +263,13 @@ class Catalog(Taxonomy, Editing):
             "cuts": con.execute("SELECT start_step, end_step FROM episode_cuts WHERE dataset = ? AND episode_id = ? "
                                 "ORDER BY start_step", key).fetchall()}
 
-    def source_owners(self, uris: Sequence[str]) -> dict[str, tuple[str, str]]:
-        """Source URI -> (dataset, status) of the episodes that hold those sources."""
+    def ingested_sources(self, dataset: str, uris: Sequence[str]) -> dict[str, tuple[str, str]]:
+        """Source URI -> (dataset it is in now, status) of the episodes ingested into `dataset` from those
+        sources: a split or merge may have moved them on, and they stay ingested all the same."""
         if not uris:
             return {}
-        rows = self.rows("SELECT source_uri, dataset, status FROM episodes WHERE source_uri IN "
-                         "(SELECT unnest(?::VARCHAR[]))", [list(uris)])
+        rows = self.rows("SELECT source_uri, dataset, status FROM episodes WHERE ingested_as = ? AND source_uri IN "
+                         "(SELECT unnest(?::VARCHAR[]))", [dataset, list(uris)])
         return {r["source_uri"]: (r["dataset"], r["status"]) for r in rows}
 
     @staticmethod

@@ -41,7 +41,7 @@ def ingest(path: str, format: str = "auto", dataset: str | None = None, task: st
     if category is not None:
         catalog.check_category(category)  # refused before anything is recorded
     catalog.ensure_dataset(dataset, format, source_uri(root), options, val_fraction)
-    owners = catalog.source_owners(uris)
+    owners = catalog.ingested_sources(dataset, uris)
     elsewhere = sorted({owners[u][0] for u in uris if u in owners and owners[u][0] != dataset})
     todo = [u for u in uris if u not in owners or owners[u] == (dataset, "failed")]
     logger.info("%s: %d %s episodes found, %d already ingested", dataset, len(uris), format, len(uris) - len(todo))

@@ -204,8 +204,9 @@ def test_reingest_keeps_curation_and_a_moved_source_stays_moved(cat):
         {"label": "reach"}, {"label": "grip"}]
     assert cat.rows("SELECT start_step, end_step FROM episode_cuts") == [{"start_step": 0, "end_step": 10}]
     cat.move_episodes([("a", "e1")], "z", "a/e1")
-    assert cat.source_owners(["file:///a/e1", "file:///a/e2", "file:///nowhere"]) == {
+    assert cat.ingested_sources("a", ["file:///a/e1", "file:///a/e2", "file:///nowhere"]) == {
         "file:///a/e1": ("z", "indexed"), "file:///a/e2": ("a", "indexed")}
+    assert cat.ingested_sources("z", ["file:///a/e1"]) == {}  # the same source may go into another dataset
 
 
 def test_flags_list_episodes_without_a_task(cat):

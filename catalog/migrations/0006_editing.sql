@@ -4,7 +4,8 @@
 
 ALTER TABLE episodes ADD COLUMN dropped BOOLEAN DEFAULT false;
 ALTER TABLE episodes ADD COLUMN drop_reason VARCHAR;
-UPDATE episodes SET dropped = false;
+ALTER TABLE episodes ADD COLUMN ingested_as VARCHAR;   -- the dataset it was ingested into (a split moves it on)
+UPDATE episodes SET dropped = false, ingested_as = dataset;
 
 ALTER TABLE datasets ADD COLUMN fps DOUBLE DEFAULT 30;
 UPDATE datasets SET fps = 30;
