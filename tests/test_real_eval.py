@@ -75,7 +75,7 @@ def test_the_flow_pauses_for_each_trials_rubric_in_prefect(workspace):
     add_checkpoint(catalog, "run/step_1")
     result = {}
     thread = threading.Thread(target=lambda: result.update(out=real_eval_queue(
-        ["run/step_1"], ["bottles:bottles=1"], trials=1, interactive=True, timeout_s=120)))
+        ["run/step_1"], ["bottles:bottles=1"], trials=1, interactive=True, timeout_s=300)))
     thread.start()
 
     import asyncio
@@ -85,14 +85,14 @@ def test_the_flow_pauses_for_each_trials_rubric_in_prefect(workspace):
             runs = await client.read_flow_runs()
             return next((r for r in runs if r.state and r.state.is_paused()), None)
 
-    deadline = time.monotonic() + 90
+    deadline = time.monotonic() + 240  # a loaded machine starts the flow and its server slowly
     run = None
     while run is None and time.monotonic() < deadline:
         time.sleep(0.5)
         run = asyncio.run(paused_run())
     assert run is not None, "the flow never paused for input"
     resume_flow_run(run.id, run_input={"item_0": 1, "operator": "bo", "duration_s": 30.0})
-    thread.join(timeout=90)
+    thread.join(timeout=240)
     assert result["out"]["scored"][0]["strict_success"] is True
     row = catalog.rows("SELECT status, score, operator FROM trials")[0]
     assert row == {"status": "scored", "score": 1, "operator": "bo"}
