@@ -75,24 +75,29 @@ def test_the_flow_pauses_for_each_trials_rubric_in_prefect(workspace):
     add_checkpoint(catalog, "run/step_1")
     result = {}
     thread = threading.Thread(target=lambda: result.update(out=real_eval_queue(
-        ["run/step_1"], ["bottles:bottles=1"], trials=1, interactive=True, timeout_s=300)))
+        ["run/step_1"], ["bottles:bottles=1"], trials=1, interactive=True, timeout_s=120)))
     thread.start()
 
     import asyncio
 
-    async def paused_run():
-        async with get_client() as client:
-            runs = await client.read_flow_runs()
-            return next((r for r in runs if r.state and r.state.is_paused()), None)
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterState, FlowRunFilterStateType
+    from prefect.client.schemas.objects import StateType
 
-    deadline = time.monotonic() + 240  # a loaded machine starts the flow and its server slowly
+    paused = FlowRunFilter(state=FlowRunFilterState(type=FlowRunFilterStateType(any_=[StateType.PAUSED])))
+
+    async def paused_run():  # asked for by state: the session's earlier runs fill more than a page
+        async with get_client() as client:
+            runs = await client.read_flow_runs(flow_run_filter=paused)
+            return next(iter(runs), None)
+
+    deadline = time.monotonic() + 120
     run = None
     while run is None and time.monotonic() < deadline:
         time.sleep(0.5)
         run = asyncio.run(paused_run())
     assert run is not None, "the flow never paused for input"
     resume_flow_run(run.id, run_input={"item_0": 1, "operator": "bo", "duration_s": 30.0})
-    thread.join(timeout=240)
+    thread.join(timeout=90)
     assert result["out"]["scored"][0]["strict_success"] is True
     row = catalog.rows("SELECT status, score, operator FROM trials")[0]
     assert row == {"status": "scored", "score": 1, "operator": "bo"}
