@@ -45,6 +45,17 @@ def _chosen(where: str | None, episode: list[str]) -> tuple[object, list, str]:
     return catalog, keys, " OR ".join(filter(None, [where and f"({where})", *episode]))
 
 
+def _cached(catalog, keys) -> dict:
+    """The episodes' rows, all of which must have a training cache (what --idle and view read)."""
+    rows = {(r["dataset"], r["episode_id"]): r for r in catalog.rows(
+        "SELECT dataset, episode_id, cache_uri, prompt, source_uri, source_format FROM episodes "
+        "WHERE cache_uri IS NOT NULL")}
+    missing = [f"{d}/{e}" for d, e in keys if (d, e) not in rows]
+    if missing:
+        fail(f"no training cache for {', '.join(missing[:20])} yet (`abc reencode` writes it)")
+    return rows
+
+
 @app.command()
 def tasks(variants: bool = typer.Option(False, "--variants", help="every task name and the task it counts as"),
           proposals: bool = typer.Option(False, "--proposals", help="the normaliser's merges not yet made"),
@@ -168,11 +179,7 @@ def _idle_cuts(catalog, keys, tolerance: float) -> dict:
     from abc_core.data.idle import active_window
     from abc_core.video.cache import CacheEpisode
 
-    rows = {(r["dataset"], r["episode_id"]): r for r in catalog.rows(
-        "SELECT dataset, episode_id, cache_uri, num_steps FROM episodes WHERE cache_uri IS NOT NULL")}
-    missing = [f"{d}/{e}" for d, e in keys if (d, e) not in rows]
-    if missing:
-        fail(f"--idle reads the training cache, which these episodes do not have yet: {', '.join(missing[:20])}")
+    rows = _cached(catalog, keys)
     wanted = {}
     for key in tqdm(keys, desc="idle heads and tails", unit="ep"):
         actions = CacheEpisode(rows[key]["cache_uri"]).states_actions()[:, layout.DIM:]
@@ -269,12 +276,7 @@ def view(episode: list[str] = typer.Argument(None, help="DATASET/EPISODE_ID ..."
     from abc_core.formats.source import source_path
 
     catalog, keys, _ = _chosen(where, episode or [])
-    rows = {(r["dataset"], r["episode_id"]): r for r in catalog.rows(
-        "SELECT dataset, episode_id, cache_uri, prompt, source_uri, source_format FROM episodes "
-        "WHERE cache_uri IS NOT NULL")}
-    missing = [f"{d}/{e}" for d, e in keys if (d, e) not in rows]
-    if missing:
-        fail(f"no training cache for {', '.join(missing[:20])} yet (`abc reencode` writes it)")
+    rows = _cached(catalog, keys)
     quality = {(r["dataset"], r["episode_id"]): r for r in catalog.rows("SELECT * FROM episode_quality")}
     episodes = []
     for key in keys:

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from abc_cli.main import app
 from abc_core import layout
-from abc_core.data.lerobot_export import ExportEpisode, cache_frames, export_lerobot
+from abc_core.data.lerobot_export import ExportEpisode, export_lerobot
 from abc_core.formats import lerobot, synthetic
 from abc_core.video.cache import CacheEpisode
 from catalog import Catalog
@@ -55,7 +55,7 @@ def test_export_reads_back_and_ingests_with_its_values(prepared, workspace, tmp_
         assert np.allclose(ep.actions, values[:, layout.DIM:], atol=1e-6)
         assert ep.prompt == row["prompt"] and ep.num_steps == len(values)
         frames = list(ep.frames())
-        stacked = list(cache_frames(CacheEpisode(row["cache_uri"])))[row.get("start", 0):row.get("stop")]
+        stacked = list(CacheEpisode(row["cache_uri"]).frames())[row.get("start", 0):row.get("stop")]
         top = np.array([f["top"] for f in frames], np.int16)
         assert top.shape == (len(values), 64, 64, 3)
         assert np.abs(top - np.array([s[:64] for s in stacked], np.int16)).mean() < 4  # re-encoded once more

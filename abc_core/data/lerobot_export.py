@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import shutil
 import uuid
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -32,7 +32,6 @@ import pyarrow.parquet as pq
 from abc_core import layout
 from abc_core.episode import EpisodeError
 from abc_core.video.cache import CacheEpisode
-from abc_core.video.storage import open_source
 
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
@@ -55,15 +54,6 @@ class ExportEpisode:
     operator_id: str | None
     start: int = 0
     stop: int | None = None
-
-
-def cache_frames(cache: CacheEpisode) -> Iterator[np.ndarray]:
-    """The cache video's stacked frames, in order."""
-    with open_source(cache.video_uri) as source, av.open(source, format="mp4") as container:
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        for frame in container.decode(stream):
-            yield frame.to_ndarray(format="rgb24")
 
 
 def _stats(values: np.ndarray) -> dict:
@@ -161,7 +151,7 @@ def _write(episodes: list[ExportEpisode], root: Path, fps: int, every: int, enco
                 env_dim = env.shape[1] if env is not None else env_dim
                 wanted, t = set(steps.tolist()), 0
                 ep_moments = {key: _Moments() for key in CAMERA_KEYS.values()}
-                for k, stacked in enumerate(cache_frames(cache)):
+                for k, stacked in enumerate(cache.frames()):
                     if k not in wanted:
                         continue
                     views = np.split(stacked, len(layout.CAMERA_ROLES), axis=0)

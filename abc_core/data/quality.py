@@ -8,14 +8,12 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from functools import cache
 
-import av
 import numpy as np
 
 from abc_core import layout
 from abc_core.data.idle import active_window
 from abc_core.episode import EpisodeError
 from abc_core.video.cache import CacheEpisode
-from abc_core.video.storage import open_source
 
 
 @dataclass(frozen=True)
@@ -61,21 +59,17 @@ def joint_limits() -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def repeated_frames(video_uri: str, thresholds: Thresholds = Thresholds()) -> np.ndarray:
+def repeated_frames(episode: CacheEpisode, thresholds: Thresholds = Thresholds()) -> np.ndarray:
     """(T, cameras) bool: whether each camera's frame repeats the previous step's (step 0: False)."""
     cameras = len(layout.CAMERA_ROLES)  # stacked top to bottom, each square
     rows, previous = [], None
-    with open_source(video_uri) as source, av.open(source, format="mp4") as container:
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        for frame in container.decode(stream):
-            grey = frame.to_ndarray(format="gray").astype(np.int16)
-            grey = grey.reshape(cameras, grey.shape[0] // cameras, grey.shape[1])
-            if previous is None:
-                rows.append(np.zeros(cameras, bool))
-            else:
-                rows.append(np.abs(grey - previous).mean(axis=(1, 2)) < thresholds.same_frame)
-            previous = grey
+    for frame in episode.frames("gray"):
+        grey = frame.astype(np.int16).reshape(cameras, frame.shape[0] // cameras, frame.shape[1])
+        if previous is None:
+            rows.append(np.zeros(cameras, bool))
+        else:
+            rows.append(np.abs(grey - previous).mean(axis=(1, 2)) < thresholds.same_frame)
+        previous = grey
     return np.array(rows, bool).reshape(-1, cameras)
 
 
@@ -108,7 +102,7 @@ def frozen_runs(repeated: np.ndarray, states: np.ndarray, thresholds: Thresholds
 def check_episode(episode: CacheEpisode, thresholds: Thresholds = Thresholds()) -> Quality:
     data = episode.states_actions()
     states, actions = data[:, : layout.DIM], data[:, layout.DIM:]
-    repeated = repeated_frames(episode.video_uri, thresholds)
+    repeated = repeated_frames(episode, thresholds)
     if len(repeated) != len(states):
         raise EpisodeError(episode.name, f"{len(repeated)} frames decoded, {len(states)} state rows",
                            episode.video_uri)

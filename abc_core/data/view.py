@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 
 from abc_core import layout
-from abc_core.data.lerobot_export import cache_frames
 from abc_core.video.cache import CacheEpisode
 
 
@@ -75,7 +74,7 @@ def _log_episode(rr, rec, ep: ViewEpisode, jpeg_quality: int) -> None:
     for start, end, label in ep.subtasks:
         rec.set_time("step", sequence=start)
         rec.log(f"{root}/subtask", rr.TextLog(f"{label} [{start}, {end})"))
-    for t, stacked in enumerate(cache_frames(cache)):
+    for t, stacked in enumerate(cache.frames()):
         rec.set_time("step", sequence=t)
         rec.set_time("time", duration=t / layout.FPS)
         for role, view in zip(layout.CAMERA_ROLES, np.split(stacked, len(layout.CAMERA_ROLES), axis=0), strict=True):

@@ -10,6 +10,7 @@ import json
 import os
 import shutil
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from fractions import Fraction
 from functools import cached_property
@@ -57,6 +58,14 @@ class CacheEpisode:
     @property
     def frame_index(self) -> FrameIndex:
         return FrameIndex(self.num_steps)
+
+    def frames(self, format: str = "rgb24") -> Iterator[np.ndarray]:
+        """The stacked video's frames in order, decoded whole (`format`: a PyAV pixel format, e.g. "gray")."""
+        with open_source(self.video_uri) as source, av.open(source, format="mp4") as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            for frame in container.decode(stream):
+                yield frame.to_ndarray(format=format)
 
     def states_actions(self) -> np.ndarray:
         data = np.frombuffer(read_bytes(join_uri(self.uri, STATES_ACTIONS)), dtype="<f8")
