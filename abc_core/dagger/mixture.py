@@ -8,15 +8,9 @@ from dataclasses import replace
 import numpy as np
 
 from abc_core.data.dataset import EpisodeRef
+from abc_core.data.idle import runs
 
 WEIGHTS = {"previous": 0.8, "interventions": 0.1, "rest": 0.1}
-
-
-def runs(flags: np.ndarray, value: bool) -> list[tuple[int, int]]:
-    """[start, stop) of each run of `value` in a boolean array."""
-    padded = np.r_[False, np.asarray(flags, bool) == value, False]
-    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
-    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
 
 
 def round_parts(previous: list[EpisodeRef], round_refs: list[EpisodeRef], flags: dict[str, np.ndarray],

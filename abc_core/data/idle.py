@@ -1,5 +1,6 @@
 """Idle heads and tails: the steps before the operator starts moving and after they stop, found from the
-commanded actions (absolute joint targets and grippers), so they can be cut from what training reads."""
+commanded actions (absolute joint targets and grippers), so they can be cut from what training reads; and the
+runs of a per-step flag (DAgger's interventions, a camera's repeated frames)."""
 
 from __future__ import annotations
 
@@ -22,3 +23,10 @@ def active_window(actions: np.ndarray, tolerance: float = 0.01, margin: int = 5)
     last = int(moved_from_end[-1]) if len(moved_from_end) else int(moved_from_start[-1])
     stop = min(len(actions), max(last + 1 + margin, start + 1))
     return start, stop
+
+
+def runs(flags: np.ndarray, value: bool) -> list[tuple[int, int]]:
+    """[start, stop) of each run of `value` in a boolean array."""
+    padded = np.r_[False, np.asarray(flags, bool) == value, False]
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))

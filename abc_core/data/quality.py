@@ -11,7 +11,7 @@ from functools import cache
 import numpy as np
 
 from abc_core import layout
-from abc_core.data.idle import active_window
+from abc_core.data.idle import active_window, runs
 from abc_core.episode import EpisodeError
 from abc_core.video.cache import CacheEpisode
 
@@ -83,19 +83,10 @@ def frozen_runs(repeated: np.ndarray, states: np.ndarray, thresholds: Thresholds
     best, camera = 0, None
     for c, role in enumerate(layout.CAMERA_ROLES):
         arms = states[:, WATCHED[role]]
-        t = 0
-        while t < len(repeated):
-            if not repeated[t, c]:
-                t += 1
-                continue
-            end = t
-            while end < len(repeated) and repeated[end, c]:
-                end += 1
-            start = t - 1  # the frame the run repeats
-            moved = np.abs(arms[start:end] - arms[start]).max() if end > start else 0.0
+        for t, end in runs(repeated[:, c], True):  # step 0 never repeats, so each run repeats frame t - 1
+            moved = np.abs(arms[t - 1:end] - arms[t - 1]).max()
             if moved > thresholds.moved_rad and end - t > best:
                 best, camera = end - t, role
-            t = end
     return best, camera
 
 
