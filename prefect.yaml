@@ -29,7 +29,7 @@ deployments:
   - name: default
     entrypoint: flows/pretrain.py:pretrain
     description: pretrain ABC-DiT on catalog episodes (SQL selection or mixture); reruns resume
-    parameters: {preset: tiny, conditioning: xattn, train: {steps: 2000, batch_size: 32}}
+    parameters: {preset: tiny, train: {steps: 2000, batch_size: 32}}
     work_pool: {name: abc}
   - name: default
     entrypoint: flows/sim_eval.py:sim_eval

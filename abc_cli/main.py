@@ -248,7 +248,8 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
               mixture: str | None = typer.Option(None, "--mixture", help='dataset weights, e.g. "a=0.8,b=0.2"'),
               preset: str = typer.Option("tiny", "--preset", help="tiny, S, B, L or xL"),
               backbone: str | None = typer.Option(None, "--backbone", help="vit or resnet (default: the preset's)"),
-              conditioning: str = typer.Option("xattn", "--conditioning", help="xattn, adaln or both"),
+              conditioning: str | None = typer.Option(None, "--conditioning",
+                                                      help="xattn, adaln or both (default: the preset's)"),
               max_prefix: int = typer.Option(7, "--max-prefix", help="training-time RTC prefix 0..N"),
               vision_weights: str | None = typer.Option(None, "--vision-weights", help="DINOv3/CLIP weights file"),
               text_weights: str | None = typer.Option(None, "--text-weights", help="CLIP folder (HF layout)"),
@@ -262,7 +263,8 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
 
     weights = _mixture(mixture)
     try:  # a bad preset or conditioning is refused here, before a flow run starts
-        model_preset(preset, backbone, conditioning=conditioning, max_prefix=max_prefix)
+        model_preset(preset, backbone, max_prefix=max_prefix, **({"conditioning": conditioning} if conditioning
+                                                                   else {}))
     except ValueError as e:
         fail(str(e))
     from flows.pretrain import pretrain

@@ -197,7 +197,8 @@ def test_conditioning_dropout_rates_and_prompts(monkeypatch):
     assert compose_prompt("fold", "op-1", "grasp") == "fold; operator: op-1; subtask: grasp"
     seen = []
     original = policy.encode
-    monkeypatch.setattr(policy, "encode", lambda i, s, prompts, d: seen.extend(prompts) or original(i, s, prompts, d))
+    monkeypatch.setattr(policy, "encode",
+                        lambda i, s, prompts, *rest: seen.extend(prompts) or original(i, s, prompts, *rest))
     data = batch(b=64)
     data["subtask"] = ["grasp"] * 32 + [""] * 32  # the second half is not annotated
     policy.loss(data, policy.draw(64, torch.Generator().manual_seed(1)))
@@ -511,7 +512,7 @@ def test_the_environment_state_loss_teaches_the_encoder_where_an_object_is():
     def state_error():
         with torch.no_grad():
             cond = policy.encode(test["images"], test["state"], test["prompt"])
-            return (policy.aux_state(cond.images) - test["environment_state"]).norm(dim=-1).mean().item()
+            return (cond.environment - test["environment_state"]).norm(dim=-1).mean().item()
 
     spread = mean_spread(test["environment_state"])
     fit(policy, squares, g, steps=300)
@@ -526,3 +527,33 @@ def test_the_environment_state_loss_teaches_the_encoder_where_an_object_is():
         assert policy.eval().loss(data, draws) == policy.loss(without, draws)  # validation: the flow loss alone
     with pytest.raises(ValueError, match="environment_dim 0"):
         ABCPolicy(PolicyConfig(aux_state_weight=1.0))
+
+
+def test_the_head_is_conditioned_on_the_estimated_environment_state_or_in_training_on_the_recorded_one():
+    """With environment_input the conditioning takes the state estimated from the images; in training, a draw
+    with true_environment gives it the recorded state instead (teacher forcing), row by row."""
+    torch.manual_seed(0)
+    vision = ResNetConfig(image_size=32, widths=(8, 16), blocks=(1, 1), keypoints=8, width=32, summary="keypoints")
+    policy = ABCPolicy(PolicyConfig(conditioning="adaln", vision=vision, head=HeadConfig(32, 1, 2), text_dim=32,
+                                    chunk=8, max_prefix=3, aux_state_weight=1.0, environment_dim=2,
+                                    environment_input=True)).eval()
+    images, xy = bright_squares(3, torch.Generator().manual_seed(1))
+    state, prompts = torch.zeros(3, 14), ["p"] * 3
+    with torch.no_grad():
+        deployed = policy.encode(images, state, prompts)
+        recorded = xy.clone()
+        recorded[1] = float("nan")  # row 1 keeps its estimate
+        taught = policy.encode(images, state, prompts, true_environment=recorded)
+        same = policy.encode(images, state, prompts, true_environment=deployed.environment)
+    assert torch.allclose(same.vector, deployed.vector)
+    assert torch.allclose(taught.vector[1], deployed.vector[1])
+    assert not torch.allclose(taught.vector[[0, 2]], deployed.vector[[0, 2]])
+    assert torch.equal(taught.environment, deployed.environment)  # the estimate itself is what the aux loss trains
+
+    draws = policy.draw(3, torch.Generator().manual_seed(0))
+    draws.true_environment[:] = torch.tensor([True, False, True])
+    data = {**batch(3), "images": images, "environment_state": xy,
+            "has_environment_state": torch.tensor([True, True, False])}
+    assert torch.equal(policy.teacher_environment(data, draws).isnan().any(-1), torch.tensor([False, True, True]))
+    with pytest.raises(ValueError, match="environment_input needs aux_state_weight"):
+        PolicyConfig(environment_input=True)

@@ -32,8 +32,9 @@ def test_pretrain_selects_by_sql_trains_and_resumes(workspace, tmp_path):
     again = pretrain(datasets=["demo"], where="operator_id = 'op-0'", train=tiny)
     assert again["run_id"] == summary["run_id"] and again["step"] == 2
     assert catalog.rows("SELECT count(*) AS n FROM checkpoints")[0]["n"] == 1  # resumed at the end: nothing new
-    adaln = pretrain(datasets=["demo"], train=tiny, policy={"conditioning": "adaln"})  # a field the flow also takes
-    assert catalog.checkpoint(adaln["last"])["conditioning"] == "adaln" and adaln["run_id"] != summary["run_id"]
+    assert catalog.checkpoint(summary["last"])["conditioning"] == "adaln"  # the tiny preset's
+    xattn = pretrain(datasets=["demo"], train=tiny, policy={"conditioning": "xattn"})  # a field the flow also takes
+    assert catalog.checkpoint(xattn["last"])["conditioning"] == "xattn" and xattn["run_id"] != summary["run_id"]
     selected = catalog.run_episodes(summary["run_id"])
     catalog.drop_episodes(catalog.episode_keys("operator_id = 'op-0'"), "edited after the run", "op-0")
     same = pretrain(data_of=summary["run_id"], train=tiny, run_name="same-data")  # what it drew, before the edit

@@ -44,6 +44,10 @@ def test_settings_left_at_none_come_from_the_model_presets_recipe():
     assert (tiny.lr, tiny.warmup_steps, tiny.schedule, tiny.freeze_text) == (3e-4, 100, "cosine", True)
     assert TrainConfig(lr=1e-3).for_preset("tiny").lr == 1e-3  # what a run sets stays
     assert FinetuneConfig().for_preset("tiny").lr == 1e-5
+    assert (tiny.start_weight, paper.start_weight, DaggerConfig().for_preset("tiny").start_weight) == (1.0, 0.0, 0.0)
+    small, large = preset("tiny"), preset("xL")  # the model's side of the recipe (README: learning)
+    assert (small.conditioning, small.vision.summary, small.aux_state_weight) == ("adaln", "keypoints", 1.0)
+    assert (large.conditioning, large.aux_state_weight, large.time_alpha) == ("xattn", 0.0, 1.0)
     ref = EpisodeRef("cache/episode_0", "d", "0", 10, "task", "op")
     job = TrainJob("run", "runs/run", preset("S"), TrainConfig(steps=3), [ref], [], "norm_stats.json")
     assert (job.train.lr, job.train.steps) == (1e-4, 3)  # a job's settings are concrete, as its job.json records

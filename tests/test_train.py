@@ -268,5 +268,7 @@ def test_aux_state_weight_trains_on_the_environment_state_the_data_recorded(tmp_
     assert trained.policy.config.environment_dim == 3
     head = [weights(tmp_path / "run", step)["aux_state.2.weight"] for step in (1, 2)]
     assert head[0].shape == (3, 32) and not torch.equal(*head)  # the auxiliary head learns
-    with pytest.raises(ValueError, match="none of the 3 training episodes has one"):
-        train(replace(job(tmp_path, cache, name="other", steps=2), policy=policy), progress=False)
+    # data without one (a real robot's): the run goes without the target, and its config says so
+    train(replace(job(tmp_path, cache, name="other", steps=2), policy=policy), progress=False)
+    without = load_checkpoint(tmp_path / "other" / "checkpoints" / "step_0000002", weights="trained")
+    assert without.policy.config.aux_state_weight == 0 and not hasattr(without.policy, "aux_state")

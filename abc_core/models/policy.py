@@ -53,6 +53,13 @@ class PolicyConfig:
     #: teaches the encoder to find the objects long before the action loss does (README: learning); 0: none
     aux_state_weight: float = 0.0
     environment_dim: int = 0  #: width of that environment state; 0: the training loop sets it from the data
+    #: the head is also conditioned on that estimate of the environment state (needs aux_state_weight): vision
+    #: reaches the actions through a few supervised numbers (where the objects are), which the head learns to act
+    #: on as fast as from the true state (README: learning)
+    environment_input: bool = False
+    #: in training, the head is given the recorded state in place of the estimate with this probability (teacher
+    #: forcing: it learns to act on the objects' poses before the estimate is good, and to trust the estimate after)
+    p_true_environment: float = 0.5
     vision_weights: str | None = None  #: DINOv3 or CLIP weights file the vision encoder starts from
     text_weights: str | None = None  #: a CLIP folder (weights, vocab.json, merges.txt); None: the built-in encoder
     text_dims: tuple[int, int, int, int] | None = None  #: CLIP text (vocab, width, depth, context), once loaded
@@ -69,6 +76,11 @@ class PolicyConfig:
         if self.aux_action_weight < 0 or self.aux_state_weight < 0:
             raise ValueError(f"aux_action_weight {self.aux_action_weight}, aux_state_weight {self.aux_state_weight}:"
                              " expected >= 0")
+        if self.environment_input and not self.aux_state_weight:
+            raise ValueError("environment_input needs aux_state_weight > 0: the estimate it conditions on is trained "
+                             "by that loss")
+        if not 0 <= self.p_true_environment <= 1:
+            raise ValueError(f"p_true_environment {self.p_true_environment}: expected a probability")
         if self.vision_weights and self.vision.kind != "vit":
             raise ValueError(f"vision_weights {self.vision_weights}: pretrained weights are for a ViT backbone, "
                              f"not {self.vision.kind}")
@@ -100,8 +112,9 @@ VISION_PRESETS = {
     "resnet": lambda name: RESNET_PRESETS["tiny" if name == "tiny" else "18"],
 }
 DEFAULT_BACKBONE = {"tiny": "resnet"}  #: presets not named here default to the paper's ViT
-#: the tiny preset's own choices for training from scratch on a CPU (README: learning); the paper's sizes keep ABC's
-TINY_RECIPE = {"time_alpha": 3.0}
+#: the tiny preset's own choices for training from scratch on a CPU (README: learning); the paper's sizes keep ABC's.
+#: The environment-state target applies where the data records one (simulation); elsewhere the run goes without
+TINY_RECIPE = {"time_alpha": 3.0, "conditioning": "adaln", "aux_state_weight": 1.0}
 
 
 def preset(name: str, backbone: str | None = None, **overrides) -> PolicyConfig:
@@ -148,6 +161,7 @@ class Conditioning:
     vector: torch.Tensor  # (B, width)
     memory: torch.Tensor | None  # (B, M, width) for xattn
     images: torch.Tensor | None = None  # (B, cameras · summary width): the vision encoder's per-camera summaries
+    environment: torch.Tensor | None = None  # (B, environment_dim): the state estimated from them (normalized)
 
 
 def compose_prompt(prompt: str, operator: str = "", subtask: str = "") -> str:
@@ -172,6 +186,7 @@ class Draws:
     drop_proprio: torch.Tensor  # (B,) bool
     operator: torch.Tensor  # (B,) bool: append the operator id
     subtask: torch.Tensor  # (B,) bool: append the subtask
+    true_environment: torch.Tensor  # (B,) bool: condition on the recorded environment state, not the estimate
 
     def rows(self, start: int, stop: int) -> Draws:
         return Draws(*(getattr(self, f)[start:stop] for f in self.__dataclass_fields__))
@@ -191,7 +206,7 @@ class ABCPolicy(nn.Module):
         self.text_proj = nn.Linear(c.text_dim, d)
         self.proprio = nn.Sequential(nn.Linear(c.state_dim, d), nn.SiLU(), nn.Linear(d, d))
         self.no_proprio = nn.Parameter(torch.zeros(d))  # stands in for a dropped state
-        inputs = 2 * d
+        inputs = 2 * d + (d if c.environment_input else 0)
         if c.conditioning != "adaln":
             self.pool = AttentionPool(d, vw, c.head.heads, c.queries_per_image, c.cameras)
         if c.conditioning != "xattn":
@@ -205,6 +220,8 @@ class ABCPolicy(nn.Module):
         if c.aux_state_weight:
             self.aux_state = nn.Sequential(nn.Linear(c.cameras * self.vision.summary_width, d), nn.SiLU(),
                                            nn.Linear(d, c.environment_dim))
+        if c.environment_input:
+            self.environment = nn.Sequential(nn.Linear(c.environment_dim, d), nn.SiLU(), nn.Linear(d, d))
         self.head = ActionHead(c.head, c.action_dim, c.chunk, cross=c.conditioning != "adaln")
         self._prompt_cache: dict[str, torch.Tensor] = {}
 
@@ -226,24 +243,34 @@ class ABCPolicy(nn.Module):
 
     # -- conditioning -------------------------------------------------------------------------------------------
     def encode(self, images: torch.Tensor, state: torch.Tensor, prompts: list[str],
-               drop_proprio: torch.Tensor | None = None) -> Conditioning:
-        """images (B, cameras, 3, H, W) uint8 or float in [0, 1]; state (B, state_dim) normalized."""
+               drop_proprio: torch.Tensor | None = None, true_environment: torch.Tensor | None = None
+               ) -> Conditioning:
+        """images (B, cameras, 3, H, W) uint8 or float in [0, 1]; state (B, state_dim) normalized;
+        `true_environment` (B, environment_dim), in training: the recorded state the head is given in place of
+        the estimate, in the rows where it is not NaN."""
         b, cams = images.shape[:2]
         x = images.flatten(0, 1)
         x = x.float() / 255.0 if not x.is_floating_point() else x
         cls, patches = self.vision(x)
+        summaries = cls.reshape(b, -1)
         parts = [self.text_proj(self.prompt_embeddings(prompts))]
         proprio = self.proprio(state)
         if drop_proprio is not None:
             proprio = torch.where(drop_proprio[:, None], self.no_proprio.expand_as(proprio), proprio)
         parts.append(proprio)
+        estimate = self.aux_state(summaries) if self.config.aux_state_weight else None
+        if self.config.environment_input:
+            given = estimate
+            if true_environment is not None:
+                given = torch.where(true_environment.isnan(), estimate, true_environment)
+            parts.append(self.environment(given))
         memory = None
         if self.config.conditioning != "adaln":
             memory = self.pool(patches.reshape(b, cams, *patches.shape[1:]))
         if self.config.conditioning != "xattn":
             summaries = self.summary(cls.reshape(b, cams, -1)) + self.camera
             parts = [summaries.flatten(1), *parts]
-        return Conditioning(self.cond(torch.cat(parts, dim=-1)), memory, cls.reshape(b, -1))
+        return Conditioning(self.cond(torch.cat(parts, dim=-1)), memory, summaries, estimate)
 
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cond: Conditioning) -> torch.Tensor:
         return self.head(x_t, t, cond.vector, cond.memory)
@@ -262,7 +289,9 @@ class ABCPolicy(nn.Module):
                      jitter=c.prefix_noise * torch.randn(shape, generator=generator),
                      drop_proprio=torch.rand(b, generator=generator) < c.p_drop_proprio,
                      operator=torch.rand(b, generator=generator) < c.p_operator,
-                     subtask=torch.rand(b, generator=generator) < c.p_subtask)
+                     subtask=torch.rand(b, generator=generator) < c.p_subtask,
+                     true_environment=torch.rand(b, generator=generator) < c.p_true_environment
+                     if c.environment_input else torch.zeros(b, dtype=torch.bool))
 
     def flow_inputs(self, actions: torch.Tensor, draws: Draws) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
                                                                           torch.Tensor]:
@@ -294,7 +323,8 @@ class ABCPolicy(nn.Module):
         prompts = [compose_prompt(p, o if op else "", s if sub else "")
                    for p, o, s, op, sub in zip(batch["prompt"], batch["operator_id"], batch["subtask"],
                                                draws.operator.tolist(), draws.subtask.tolist(), strict=True)]
-        cond = self.encode(batch["images"], batch["state"], prompts, draws.drop_proprio.to(actions.device))
+        cond = self.encode(batch["images"], batch["state"], prompts, draws.drop_proprio.to(actions.device),
+                           self.teacher_environment(batch, draws))
         x_t, t_tok, target, in_prefix = self.flow_inputs(actions, draws)
         k = draws.t.shape[1]
         aux = self.aux_terms(cond, batch) if self.training else None
@@ -305,6 +335,15 @@ class ABCPolicy(nn.Module):
         weight = (~in_prefix & ~batch["action_is_pad"].to(actions.device).repeat_interleave(k, 0)).float()
         loss = ((error * weight).sum(1) / weight.sum(1).clamp(min=1.0)).mean()
         return loss if aux is None else loss + aux
+
+    def teacher_environment(self, batch: dict, draws: Draws) -> torch.Tensor | None:
+        """(B, environment_dim): the recorded environment state where the head is to be given it in place of the
+        estimate (its draw says so and the sample has one), NaN elsewhere; None without environment_input."""
+        if not self.config.environment_input or "environment_state" not in batch:
+            return None
+        target = batch["environment_state"]
+        use = draws.true_environment.to(target.device) & batch["has_environment_state"].to(target.device)
+        return torch.where(use[:, None], target, torch.full_like(target, float("nan")))
 
     def aux_terms(self, cond: Conditioning, batch: dict) -> torch.Tensor | None:
         """The weighted auxiliary losses of a training batch (None: none configured)."""
@@ -320,7 +359,7 @@ class ABCPolicy(nn.Module):
         one (normalized units)."""
         target = batch["environment_state"].to(cond.images.device)
         has = batch["has_environment_state"].to(cond.images.device).float()
-        error = F.mse_loss(self.aux_state(cond.images), target, reduction="none").mean(-1)
+        error = F.mse_loss(cond.environment, target, reduction="none").mean(-1)
         return (error * has).sum() / has.sum().clamp(min=1.0)
 
     def aux_loss(self, cond: Conditioning, batch: dict) -> torch.Tensor:

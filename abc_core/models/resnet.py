@@ -57,7 +57,7 @@ class ResNetConfig:
 
 
 RESNET_PRESETS = {
-    "tiny": ResNetConfig(),
+    "tiny": ResNetConfig(summary="keypoints"),
     "18": ResNetConfig(image_size=224, stem_stride=4, widths=(64, 128, 256, 512), blocks=(2, 2, 2, 2), width=512),
 }
 

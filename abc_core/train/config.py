@@ -10,9 +10,10 @@ SCHEDULES = ("constant", "cosine", "linear")
 #: what a setting left at none becomes, by model preset: the tiny preset's recipe for a CPU (README: learning)
 #: and, for the paper's sizes, ABC's
 PRESET_RECIPES = {
-    "tiny": {"lr": 3e-4, "warmup_steps": 100, "schedule": "cosine", "freeze_text": True, "augment_geometry": False},
+    "tiny": {"lr": 3e-4, "warmup_steps": 100, "schedule": "cosine", "freeze_text": True, "augment_geometry": False,
+             "start_weight": 1.0},
     "paper": {"lr": 1e-4, "warmup_steps": 1000, "schedule": "constant", "freeze_text": False,
-              "augment_geometry": True},
+              "augment_geometry": True, "start_weight": 0.0},
 }
 
 
@@ -73,10 +74,11 @@ class TrainConfig:
                                           "more often: each in proportion to 1 + this × its keyframe score (the "
                                           "change between the actions before and after it) over the mean; 0: "
                                           "uniform")
-    start_weight: float = setting(0.0, "draw the first start_steps of every episode more often: in proportion to "
-                                       "1 + this over their share of the data (1: about half the samples come "
-                                       "from there in 280-step episodes); where the arms still rest at home only "
-                                       "the images say where to go; 0: no extra weight")
+    start_weight: float | None = setting(None, "draw the first start_steps of every episode more often: in "
+                                               "proportion to 1 + this over their share of the data (1: about half "
+                                               "the samples come from there in 280-step episodes); where the arms "
+                                               "still rest at home only the images say where to go; 0: no extra "
+                                               "weight" + by_preset("start_weight"))
     start_steps: int = setting(40, "how many of each episode's first steps start_weight draws more often")
     seed: int = setting(0, "seed of the data order and every random draw")
     device: str = setting("auto", "auto (CUDA when available), cpu, cuda, cuda:N")
@@ -96,7 +98,7 @@ class TrainConfig:
             raise ValueError("loader_workers and warmup_steps must be >= 0")
         if self.ema_decay is not None and not 0 < self.ema_decay < 1:
             raise ValueError(f"ema_decay {self.ema_decay}: expected between 0 and 1 (or none)")
-        if self.keyframe_weight < 0 or self.start_weight < 0:
+        if self.keyframe_weight < 0 or (self.start_weight or 0) < 0:
             raise ValueError(f"keyframe_weight {self.keyframe_weight}, start_weight {self.start_weight}: expected "
                              ">= 0")
         if self.start_steps < 1:
@@ -127,6 +129,7 @@ def recipe(name: str, base: type[TrainConfig] = TrainConfig, **defaults) -> type
 
 #: the released finetune: the pretraining recipe at LR 1e-5
 FinetuneConfig = recipe("FinetuneConfig", steps=1000, lr=1e-5)
-#: a DAgger round: a short continuation on the round's mixture, one checkpoint, kept
+#: a DAgger round: a short continuation on the round's mixture, one checkpoint, kept; its draws follow the mixture
+#: alone (no extra weight on the first steps of each window)
 DaggerConfig = recipe("DaggerConfig", steps=200, batch_size=8, lr=1e-5, warmup_steps=10, eval_every=None,
-                      checkpoint_every=None, keep_best=1)
+                      checkpoint_every=None, keep_best=1, start_weight=0.0)

@@ -344,15 +344,18 @@ class Trainer:
 
     def _environment_targets(self) -> Stats | None:
         """With aux_state_weight, the stats the training episodes' environment state is normalized with; the job's
-        policy gets that state's width. An error where no training episode recorded one."""
+        policy gets that state's width. Where no training episode recorded one (real robots do not), the run trains
+        without that target, and says so in its log and its config."""
         job = self.job
         if not job.policy.aux_state_weight:
             return None
         stats = environment_stats(job.train_episodes)
         if stats is None:
-            raise ValueError(f"{job.run_id}: aux_state_weight {job.policy.aux_state_weight} needs episodes recorded "
-                             f"with an environment state; none of the {len(job.train_episodes)} training episodes "
-                             "has one (set aux_state_weight 0)")
+            if self.main:
+                log.warning("%s: none of the %d training episodes recorded an environment state: training without "
+                            "the environment-state target (aux_state_weight 0)", job.run_id, len(job.train_episodes))
+            self.job = replace(job, policy=replace(job.policy, aux_state_weight=0.0, environment_input=False))
+            return None
         dim = len(stats.mean)
         if job.policy.environment_dim not in (0, dim):
             raise ValueError(f"{job.run_id}: environment_dim {job.policy.environment_dim}, the data's environment "
