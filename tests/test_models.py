@@ -549,6 +549,7 @@ def test_the_head_is_conditioned_on_the_estimated_environment_state_or_in_traini
     assert torch.allclose(taught.vector[1], deployed.vector[1])
     assert not torch.allclose(taught.vector[[0, 2]], deployed.vector[[0, 2]])
     assert torch.equal(taught.environment, deployed.environment)  # the estimate itself is what the aux loss trains
+    assert deployed.images.shape == (3, 3 * policy.vision.summary_width)  # the raw summaries the aux heads read
 
     draws = policy.draw(3, torch.Generator().manual_seed(0))
     draws.true_environment[:] = torch.tensor([True, False, True])

@@ -53,9 +53,9 @@ class PolicyConfig:
     #: teaches the encoder to find the objects long before the action loss does (README: learning); 0: none
     aux_state_weight: float = 0.0
     environment_dim: int = 0  #: width of that environment state; 0: the training loop sets it from the data
-    #: the head is also conditioned on that estimate of the environment state (needs aux_state_weight): vision
-    #: reaches the actions through a few supervised numbers (where the objects are), which the head learns to act
-    #: on as fast as from the true state (README: learning)
+    #: the head is also conditioned on that estimate of the environment state (needs aux_state_weight), so vision
+    #: reaches the actions through a few supervised numbers (where the objects are); an ablation, measured worse
+    #: than without on the tiny recipe (README: learning)
     environment_input: bool = False
     #: in training, the head is given the recorded state in place of the estimate with this probability (teacher
     #: forcing: it learns to act on the objects' poses before the estimate is good, and to trust the estimate after)
@@ -252,13 +252,13 @@ class ABCPolicy(nn.Module):
         x = images.flatten(0, 1)
         x = x.float() / 255.0 if not x.is_floating_point() else x
         cls, patches = self.vision(x)
-        summaries = cls.reshape(b, -1)
+        flat = cls.reshape(b, -1)  # (B, cameras · summary width)
         parts = [self.text_proj(self.prompt_embeddings(prompts))]
         proprio = self.proprio(state)
         if drop_proprio is not None:
             proprio = torch.where(drop_proprio[:, None], self.no_proprio.expand_as(proprio), proprio)
         parts.append(proprio)
-        estimate = self.aux_state(summaries) if self.config.aux_state_weight else None
+        estimate = self.aux_state(flat) if self.config.aux_state_weight else None
         if self.config.environment_input:
             given = estimate
             if true_environment is not None:
@@ -270,7 +270,7 @@ class ABCPolicy(nn.Module):
         if self.config.conditioning != "xattn":
             summaries = self.summary(cls.reshape(b, cams, -1)) + self.camera
             parts = [summaries.flatten(1), *parts]
-        return Conditioning(self.cond(torch.cat(parts, dim=-1)), memory, summaries, estimate)
+        return Conditioning(self.cond(torch.cat(parts, dim=-1)), memory, flat, estimate)
 
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cond: Conditioning) -> torch.Tensor:
         return self.head(x_t, t, cond.vector, cond.memory)
