@@ -21,7 +21,7 @@ from rich.table import Table
 from scipy.stats import bootstrap
 
 from abc_core.sim import EVAL_SEED
-from bench.learning import success, trial_results
+from bench.learning import SECONDS, success, trial_results
 from bench.machine import machine_load, use_workspace
 
 
@@ -48,7 +48,7 @@ def trial_cap(catalog, checkpoint: str, spec: str, trials: int, asked: float | N
     if len(caps) > 1 or (caps and asked is not None and asked not in caps):
         raise SystemExit(f"{checkpoint}: its held-out trials of {spec} were capped at {sorted(caps)} s of sim time, "
                          f"not --seconds {asked}; before and after must be scored alike")
-    return caps.pop() if caps else asked or 25.0
+    return caps.pop() if caps else asked or SECONDS
 
 
 def main() -> None:

@@ -36,6 +36,7 @@ from bench.machine import machine_load, use_workspace
 
 TASK = "bottles"
 FRACTIONS = (0.25, 0.5, 1.0)
+SECONDS = 25.0  #: sim-time cap of a trial
 
 
 def pool(workers: int = 2) -> ProcessPoolExecutor:
@@ -136,7 +137,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100, help="expert demonstrations")
     parser.add_argument("--cpu-minutes", type=float, default=60.0, help="training budget, CPU time")
     parser.add_argument("--trials", type=int, default=40, help="held-out seeds per policy")
-    parser.add_argument("--seconds", type=float, default=25.0, help="sim time cap per trial")
+    parser.add_argument("--seconds", type=float, default=SECONDS, help="sim time cap per trial")
     parser.add_argument("--fit-trials", type=int, default=0,
                         help="the last checkpoint on this many demonstration seeds too")
     parser.add_argument("--backbone", default=None, help="vit or resnet (default: the tiny preset's)")
