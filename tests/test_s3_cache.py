@@ -118,7 +118,7 @@ def test_a_wrong_key_fails_each_upload_at_once_and_leaves_nothing_behind(s3, tmp
     from flows.prepare_data import prepare_data
 
     waits = []
-    monkeypatch.setattr(storage.time, "sleep", waits.append)  # a retry would wait first
+    monkeypatch.setattr(storage, "_pause", waits.append)  # a retry would wait first (time.sleep is global)
     synthetic.write_dataset(tmp_path / "rec", episodes=2, seconds=1.0)
     with pytest.raises(NothingDone, match="no usable episode"):
         prepare_data([str(tmp_path / "rec")], "recorder", "rec", cache=f"s3://{BUCKET}/prefix", val_fraction=0.0)

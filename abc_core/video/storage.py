@@ -87,6 +87,11 @@ def _s3_error(e: Exception, location: S3Location) -> SourceError | None:
     return None  # connection refused, reset, timeouts: transient
 
 
+def _pause(seconds: float) -> None:
+    """The wait before a retry (a function of its own, so that a test can count retries)."""
+    time.sleep(seconds)
+
+
 def with_retries(fn, location: S3Location, retries: int = 4, backoff_s: float = 0.1):
     """Call `fn`, retrying transient S3 failures with exponential backoff; permanent ones raise at once."""
     delay = backoff_s
@@ -99,7 +104,7 @@ def with_retries(fn, location: S3Location, retries: int = 4, backoff_s: float = 
                 raise permanent from e
             if attempt == retries:
                 raise SourceError(f"{location}: S3 request failed {retries + 1} times ({type(e).__name__}: {e})") from e
-            time.sleep(delay)
+            _pause(delay)
             delay *= 2
 
 
