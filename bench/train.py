@@ -4,7 +4,8 @@ Measured in one run and printed as tables, with the machine's load at start and 
 1. training samples/s of the `tiny` preset on real cache episodes (synthetic recordings re-encoded by the
    pipeline at 224 px, resized to the tiny ViT's 96 px by the dataset), batch 8, with 0 and 2 DataLoader
    workers, and the share of each step spent waiting for the batch; then with 1 and 2 torch threads, on an idle
-   machine and beside a second busy process (torch matmuls on 2 threads, as a second training would run);
+   machine and beside a second busy process (torch matmuls on 2 threads, as a second training would run); then
+   with 1 thread in fp32 and with the ResNet's convolutions in bf16 (what precision `auto` does on an AMX CPU);
 2. inference ms per chunk (10 Euler steps, one observation): vision features computed once and reused by
    every step, against recomputing them at every step; eager against torch.compile of the action head;
 3. per preset, parameter counts (backbone / head / total) and training FLOPs per sample (3 × the forward pass,
@@ -33,6 +34,7 @@ from abc_core.formats import recorder, synthetic
 from abc_core.formats.source import source_uri
 from abc_core.models.policy import HEAD_PRESETS, ABCPolicy, count_parameters, preset
 from abc_core.models.vit import VIT_PRESETS
+from abc_core.train.loop import cpu_has_amx_bf16
 from abc_core.video.cache import CacheEpisode, write_episode
 from bench.machine import machine_load
 
@@ -50,9 +52,11 @@ def cache_episodes(root: Path) -> tuple[list[EpisodeRef], object]:
     return refs, compute_norm_stats(CacheEpisode(r.cache_uri).states_actions() for r in refs)
 
 
-def training_rate(refs, norm, workers: int, steps: int) -> tuple[float, float]:
+def training_rate(refs, norm, workers: int, steps: int, trunk_dtype: torch.dtype | None = None
+                  ) -> tuple[float, float]:
     torch.manual_seed(0)
     policy = ABCPolicy(preset("tiny"))
+    policy.vision.trunk_dtype = trunk_dtype
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=0.01)
     data = ChunkDataset(refs, norm, DataConfig(image_size=policy.config.vision.image_size))
     sampler = torch.utils.data.RandomSampler(data, replacement=True, num_samples=10**6,
@@ -154,6 +158,14 @@ def main() -> None:
                 rate = threaded_rate(refs, norm, threads, busy, args.steps)
                 speed.add_row(f"training samples/s, {threads} torch thread{'s' * (threads > 1)}, {where}",
                               f"{rate:.1f}")
+        before = torch.get_num_threads()
+        torch.set_num_threads(1)
+        auto = "bf16 convolutions" if cpu_has_amx_bf16() else "fp32"
+        for name, dtype in (("fp32", None), ("the ResNet's convolutions in bf16", torch.bfloat16)):
+            rate = training_rate(refs, norm, 0, args.steps, dtype)[0]
+            speed.add_row(f"training samples/s, 1 thread, {name}", f"{rate:.1f}")
+        speed.add_row("  (precision auto on this CPU)", auto)
+        torch.set_num_threads(before)
     torch.manual_seed(0)
     policy = ABCPolicy(preset("tiny")).eval()
     speed.add_row("inference ms/chunk, eager, vision features cached", f"{inference_ms(policy, True):.1f}")

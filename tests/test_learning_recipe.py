@@ -1,6 +1,6 @@
 """What the training recipe does on a CPU: each rank takes its share of the cores, a vision encoder from random
-weights learns at the full LR, augmentation changes from epoch to epoch, a dimension that never moves cannot blow
-up normalization, and a chunk ends with its window."""
+weights learns at the full LR, a CPU with AMX runs a ResNet's convolutions in bf16, augmentation changes from
+epoch to epoch, a dimension that never moves cannot blow up normalization, and a chunk ends with its window."""
 
 import json
 import os
@@ -16,6 +16,7 @@ from abc_core.data.augment import AugmentConfig
 from abc_core.data.dataset import ChunkDataset, DataConfig
 from abc_core.data.norm import STD_FLOOR, NormStats, Stats
 from abc_core.models.policy import build_policy
+from abc_core.models.resnet import ResNetConfig
 from abc_core.train import TrainConfig, train
 from abc_core.train.loop import augmentation, param_groups, training_threads
 
@@ -71,6 +72,42 @@ def test_the_vision_lr_scale_follows_where_the_encoder_starts():
     policy.config = replace(policy.config, vision_weights="dinov3.safetensors")
     assert vision_lr(TrainConfig(lr=1e-3)) == 1e-3 * 0.1  # pretrained: ABC's 0.1
     assert vision_lr(TrainConfig(lr=1e-3, vision_lr_scale=0.5)) == 1e-3 * 0.5  # as set
+
+
+def test_auto_precision_on_an_amx_cpu_runs_a_resnets_convolutions_alone_in_bf16(tmp_path, cache, monkeypatch):  # noqa: F811
+    from abc_core.train import loop
+
+    resnet = replace(MICRO, vision=ResNetConfig(image_size=32, widths=(8, 16), blocks=(1, 1), keypoints=4, width=32))
+    cpu = torch.device("cpu")
+    for amx, expected in ((True, "bf16 convolutions"), (False, "fp32")):
+        monkeypatch.setattr(loop, "cpu_has_amx_bf16", lambda amx=amx: amx)
+        assert loop.precision_applied(TrainConfig(), cpu, build_policy(resnet)) == expected
+    assert loop.precision_applied(TrainConfig(precision="fp32"), cpu, build_policy(resnet)) == "fp32"
+    assert loop.precision_applied(TrainConfig(), cpu, build_policy(MICRO)) == "fp32"  # a ViT: as it was
+
+    monkeypatch.setattr(loop, "cpu_has_amx_bf16", lambda: True)
+    dtypes = set()
+    original = loop.build_policy
+
+    def watched(config):
+        policy = original(config)
+        policy.vision.stem.register_forward_hook(lambda m, i, out: dtypes.add(out.dtype))
+        policy.vision.readout.register_forward_hook(lambda m, i, out: dtypes.add(out[1].dtype))
+        return policy
+
+    monkeypatch.setattr(loop, "build_policy", watched)
+    summary = train(replace(job(tmp_path, cache, "amx", steps=2), policy=resnet), progress=False)
+    assert summary["applied"]["precision"] == "bf16 convolutions"
+    assert dtypes == {torch.bfloat16, torch.float32}  # the stem in bf16, the keypoints in fp32
+    assert np.isfinite(summary["metrics"]["train_loss"])
+
+    encoder = build_policy(resnet).vision.eval()
+    images = torch.rand(2, 3, 32, 32)
+    summary32, _ = encoder(images)
+    encoder.trunk_dtype = torch.bfloat16
+    summary16, tokens16 = encoder(images)
+    assert summary16.dtype == tokens16.dtype == torch.float32
+    assert torch.allclose(summary16, summary32, atol=0.05)  # the keypoints barely move
 
 
 def test_augmentation_changes_from_epoch_to_epoch_and_repeats_within_one(cache):  # noqa: F811

@@ -6,6 +6,7 @@ there. Same interface as the ViT: images -> (summary (N, width), tokens (N, T, w
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import torch
@@ -133,6 +134,9 @@ class ResNet(nn.Module):
                         else MapTokens(cin, c.map_size ** 2, c.width))
         self.norm = nn.LayerNorm(c.width)
         self.pixels = PixelInput(c.image_size, c.mean, c.std)
+        #: a dtype to autocast the convolutions to (a setting of the run, not of the model: see
+        #: `abc_core.train.loop.bf16_convolutions`); the readout always runs in fp32
+        self.trunk_dtype: torch.dtype | None = None
 
     @property
     def width(self) -> int:
@@ -143,6 +147,9 @@ class ResNet(nn.Module):
         return 2 * self.config.keypoints if self.config.summary == "keypoints" else self.config.width
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        tokens, where = self.readout(self.stages(self.stem(self.pixels(images))))
+        x = self.pixels(images)
+        with torch.autocast(x.device.type, dtype=self.trunk_dtype) if self.trunk_dtype else nullcontext():
+            features = self.stages(self.stem(x))
+        tokens, where = self.readout(features.float())
         tokens = self.norm(tokens)
         return (where.flatten(1) if self.config.summary == "keypoints" else tokens.mean(1)), tokens

@@ -52,7 +52,8 @@ class TrainConfig:
     ema_decay: float | None = setting(0.999, "decay of the weights' moving average, which evaluation, serving and "
                                              "finetuning use (warmed up as min(decay, (1+n)/(10+n))); none: no EMA")
     accumulate: int = setting(1, "micro-batches per optimizer step")
-    precision: str = setting("auto", "auto (bf16 autocast where the device supports it), bf16 or fp32")
+    precision: str = setting("auto", "auto: bf16 autocast on a CUDA device that supports it, a ResNet's "
+                                     "convolutions alone in bf16 on a CPU with AMX-BF16, else fp32; bf16; fp32")
     compile: bool = setting(False, "torch.compile the policy")
     eval_every: int | None = setting(100, "steps between offline evaluations (val loss, val action error), and one "
                                           "at the end; none: only at the end")

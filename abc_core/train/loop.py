@@ -38,6 +38,7 @@ from abc_core.data.labels import label_vocabulary
 from abc_core.data.mixture import MixtureSampler, normalize_weights
 from abc_core.data.norm import STD_FLOOR, NormStats, Stats
 from abc_core.models.policy import ABCPolicy, build_policy
+from abc_core.models.resnet import ResNet
 from abc_core.plots import pyplot, save_png
 from abc_core.train.checkpoint import EMA_WEIGHTS, latest, load_checkpoint, save_checkpoint, step_dir
 from abc_core.train.config import TrainConfig
@@ -146,10 +147,32 @@ def pick_device(cfg: TrainConfig, local_rank: int) -> torch.device:
     return torch.device(cfg.device)
 
 
-def autocast(cfg: TrainConfig, device: torch.device):
-    bf16 = cfg.precision == "bf16" or (
+def bf16_step(cfg: TrainConfig, device: torch.device) -> bool:
+    """bf16 autocast of the whole step: asked for, or `auto` on a CUDA device that supports it."""
+    return cfg.precision == "bf16" or (
         cfg.precision == "auto" and device.type == "cuda" and torch.cuda.is_bf16_supported())
-    return torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else nullcontext()
+
+
+def autocast(cfg: TrainConfig, device: torch.device):
+    return torch.autocast(device.type, dtype=torch.bfloat16) if bf16_step(cfg, device) else nullcontext()
+
+
+def cpu_has_amx_bf16() -> bool:
+    return torch.cpu._is_amx_tile_supported() and torch.cpu._is_avx512_bf16_supported()
+
+
+def bf16_convolutions(cfg: TrainConfig, device: torch.device, policy: ABCPolicy) -> bool:
+    """`auto` on a CPU with AMX-BF16 runs a ResNet's convolutions, and only those, in bf16: there they were
+    measured 1.9× faster than fp32, where the small head's bf16 matmuls were slower than fp32 ones (bench.train)."""
+    return (cfg.precision == "auto" and device.type == "cpu" and isinstance(policy.vision, ResNet)
+            and cpu_has_amx_bf16())
+
+
+def precision_applied(cfg: TrainConfig, device: torch.device, policy: ABCPolicy) -> str:
+    """What `cfg.precision` became on this device, as the run's config records it."""
+    if bf16_convolutions(cfg, device, policy):
+        return "bf16 convolutions"
+    return "bf16" if bf16_step(cfg, device) else "fp32"
 
 
 def vision_lr_scale(cfg: TrainConfig, policy: ABCPolicy) -> float:
@@ -312,6 +335,8 @@ class Trainer:
         self.labels = self._labels(resume)
         self.policy = policy.to(self.device)
         self.policy.text.requires_grad_(not cfg.freeze_text)
+        if bf16_convolutions(cfg, self.device, self.policy):
+            self.policy.vision.trunk_dtype = torch.bfloat16  # the EMA copy below keeps it
         self.ema = None
         if cfg.ema_decay:
             self.ema = AveragedModel(self.policy, multi_avg_fn=ema_average(cfg.ema_decay))
@@ -400,6 +425,7 @@ class Trainer:
             log.warning("%s: action dimensions that barely move in the data (std < %g), normalized at that "
                         "floor and left out of val action error: %s", job.run_id, STD_FLOOR, ", ".join(idle))
         applied = {"threads": self.threads, "vision_lr_scale": vision_lr_scale(cfg, self.policy),
+                   "precision": precision_applied(cfg, self.device, self.policy),
                    "near_constant_actions": idle}
         size = self.policy.config.vision.image_size
         train_set, sizes, weights = datasets(job.train_episodes, norm, DataConfig(
