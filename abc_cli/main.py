@@ -263,8 +263,7 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
 
     weights = _mixture(mixture)
     try:  # a bad preset or conditioning is refused here, before a flow run starts
-        model_preset(preset, backbone, max_prefix=max_prefix, **({"conditioning": conditioning} if conditioning
-                                                                   else {}))
+        model_preset(preset, backbone, max_prefix=max_prefix, conditioning=conditioning)
     except ValueError as e:
         fail(str(e))
     from flows.pretrain import pretrain

@@ -24,9 +24,9 @@ def pretrain(datasets: list[str] | None = None, where: str | None = None, mixtur
     trained on instead."""
     if data_of and (where or datasets or mixture):
         raise ValueError("data_of replaces the selection: give it without where, datasets or mixture")
-    given = {"conditioning": conditioning} if conditioning else {}
-    policy = model_preset(preset, backbone, **{**given, "max_prefix": max_prefix, "vision_weights": vision_weights,
-                                               "text_weights": text_weights, **(policy or {})})
+    policy = model_preset(preset, backbone, **{"conditioning": conditioning, "max_prefix": max_prefix,
+                                               "vision_weights": vision_weights, "text_weights": text_weights,
+                                               **(policy or {})})
     selection = {"where": where, "datasets": datasets} | ({"data_of": data_of} if data_of else {})
     run_id = run_name or run_id_for("pretrain", preset, policy.conditioning, {
         "selection": selection, "mixture": mixture, "policy": policy.to_json(), "train": train.__dict__})

@@ -34,9 +34,11 @@ def test_presets_match_the_papers_sizes(name):
     assert abs(count_parameters(policy.vision) / 85.7e6 - 1) < 0.01  # DINOv3 ViT-B/16, as the FLOPs table says
 
 
-def test_a_preset_takes_fields_of_its_backbone_as_a_dict():
-    config = preset("tiny", vision={"summary": "keypoints"}, conditioning="adaln")
-    assert config.vision == replace(preset("tiny").vision, summary="keypoints") and config.conditioning == "adaln"
+def test_a_preset_takes_fields_of_its_backbone_as_a_dict_and_keeps_its_own_for_none():
+    config = preset("tiny", vision={"mean": (0.5, 0.5, 0.5)}, conditioning="xattn")
+    assert config.vision == replace(preset("tiny").vision, mean=(0.5, 0.5, 0.5)) and config.conditioning == "xattn"
+    assert preset("tiny", conditioning=None).conditioning == "adaln"  # a CLI option or flow argument left unset
+    assert preset("S", conditioning=None).conditioning == "xattn"
 
 
 def small_vit(**kw) -> ViT:

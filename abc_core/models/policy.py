@@ -119,7 +119,8 @@ TINY_RECIPE = {"time_alpha": 3.0, "conditioning": "adaln", "aux_state_weight": 1
 
 def preset(name: str, backbone: str | None = None, **overrides) -> PolicyConfig:
     """The `name` preset with a `backbone` (vit or resnet; None: the preset's default); `overrides` are fields of
-    its PolicyConfig, where a dict under "vision" changes fields of the backbone's config."""
+    its PolicyConfig, where a dict under "vision" changes fields of the backbone's config and None keeps the
+    preset's value."""
     if name not in HEAD_PRESETS:
         raise ValueError(f"unknown model preset {name!r}; available: {', '.join(HEAD_PRESETS)}")
     backbone = backbone or DEFAULT_BACKBONE.get(name, "vit")
@@ -129,6 +130,7 @@ def preset(name: str, backbone: str | None = None, **overrides) -> PolicyConfig:
     if isinstance(overrides.get("vision"), dict):  # e.g. {"summary": "keypoints"} from a CLI's JSON
         vision = replace(vision, **overrides.pop("vision"))
     recipe = TINY_RECIPE if name == "tiny" else {}
+    overrides = {k: v for k, v in overrides.items() if v is not None}
     return replace(PolicyConfig(preset=name, vision=vision, head=HEAD_PRESETS[name], **recipe), **overrides)
 
 
