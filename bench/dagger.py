@@ -38,17 +38,16 @@ def starting_checkpoint(catalog, spec: str, trials: int, target: float = 0.4) ->
     return min(rows, key=lambda r: abs(r["s"] - target))["checkpoint_id"]
 
 
-def trial_cap(catalog, checkpoint: str, spec: str, trials: int, asked: float | None) -> float:
-    """The sim-time cap of the round's trials: that of the starting checkpoint's scored held-out trials, which are
-    not run again (a trial is kept by checkpoint, task and seed), so its "after" is measured like its "before"."""
+def trial_cap(catalog, checkpoint: str, spec: str, trials: int, asked: float | None) -> float | None:
+    """The sim-time cap of the round's trials: as asked, else that of the starting checkpoint's scored held-out
+    trials, so that they are not run again (a trial scored under another cap is), else bench.learning's."""
+    if asked is not None:
+        return asked
     caps = {r["cap"] for r in catalog.rows(
         "SELECT CAST(json_extract(config, '$.max_seconds') AS DOUBLE) AS cap FROM trials WHERE checkpoint_id = ? "
         "AND task = ? AND mode = 'sim' AND status = 'scored' AND seed >= ? AND seed < ?",
         [checkpoint, spec, EVAL_SEED, EVAL_SEED + trials])}
-    if len(caps) > 1 or (caps and asked is not None and asked not in caps):
-        raise SystemExit(f"{checkpoint}: its held-out trials of {spec} were capped at {sorted(caps)} s of sim time, "
-                         f"not --seconds {asked}; before and after must be scored alike")
-    return caps.pop() if caps else asked or SECONDS
+    return caps.pop() if len(caps) == 1 else SECONDS
 
 
 def main() -> None:
@@ -59,7 +58,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20, help="rollouts in the round")
     parser.add_argument("--trials", type=int, default=40, help="held-out seeds before and after")
     parser.add_argument("--seconds", type=float, default=None, help="sim time cap per trial and rollout (default: "
-                        "the cap the starting checkpoint's held-out trials had, so before and after compare)")
+                        "the cap the starting checkpoint's held-out trials had, so that they are not run again)")
     parser.add_argument("--steps", type=int, default=400, help="training steps of the round")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--lr", type=float, default=1e-4)

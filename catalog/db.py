@@ -462,12 +462,14 @@ class Catalog(Taxonomy, Editing):
             con.executemany("INSERT INTO scores VALUES (?, ?, ?, ?)",
                             [[trial["trial_id"], k, v, max_points[k]] for k, v in items.items()])
 
-    def scored_sim_trials(self, checkpoint_ids: Sequence[str], task: str) -> set[tuple[str, int]]:
+    def scored_sim_trials(self, checkpoint_ids: Sequence[str], task: str) -> dict[tuple[str, int], dict]:
+        """(checkpoint id, seed) -> the runner settings it was scored under, for the scored sim trials of `task`."""
         if not checkpoint_ids:
-            return set()
-        rows = self.rows(f"SELECT checkpoint_id, seed FROM trials WHERE mode = 'sim' AND task = ? AND status = 'scored'"
-                         f" AND checkpoint_id IN ({', '.join('?' * len(checkpoint_ids))})", [task, *checkpoint_ids])
-        return {(r["checkpoint_id"], r["seed"]) for r in rows}
+            return {}
+        rows = self.rows(f"SELECT checkpoint_id, seed, config FROM trials WHERE mode = 'sim' AND task = ? AND "
+                         f"status = 'scored' AND checkpoint_id IN ({', '.join('?' * len(checkpoint_ids))})",
+                         [task, *checkpoint_ids])
+        return {(r["checkpoint_id"], r["seed"]): json.loads(r["config"] or "{}") for r in rows}
 
     def scores(self, checkpoint_ids: Sequence[str] | None = None) -> list[dict]:
         """Trials, strict success and progress per checkpoint, task and mode (of `checkpoint_ids`, or all)."""

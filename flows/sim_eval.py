@@ -1,7 +1,8 @@
 """sim-eval: checkpoints × tasks × seeded trials in the simulator, in parallel processes; each trial's rubric
 breakdown, score, strict success, progress and duration go to the catalog (marked sim), rollout MP4s of the
-first trials to $ABC_HOME/evals. A (checkpoint, task, seed) already scored is never run again, so reruns and
-the scheduled sweep only fill in what is missing."""
+first trials to $ABC_HOME/evals. A (checkpoint, task, seed) already scored under the same runner settings
+(prefix, horizon, operator, time cap, render profile) is never run again, so reruns and the scheduled sweep only
+fill in what is missing; one scored under other settings is run again and replaced."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""Evaluation tasks: sim trials of checkpoints (each recorded in the catalog with its rubric breakdown, none run
-twice), and the score table as a Prefect artifact."""
+"""Evaluation tasks: sim trials of checkpoints (each recorded in the catalog with its rubric breakdown and the
+runner settings it ran under, none run twice under the same ones), and the score table as a Prefect artifact."""
 
 from __future__ import annotations
 
@@ -16,6 +16,14 @@ from abc_core.workspace import Workspace
 from catalog import Catalog
 from tasks.fanout import fan_out
 
+#: the runner settings a sim trial's outcome depends on, with their defaults: a trial scored under other ones is
+#: run again (and replaced), so a checkpoint's scores for a task all come from one set of settings
+TRIAL_SETTINGS = {"prefix": 1, "horizon": 8, "operator": "", "max_seconds": None, "profile": "fast"}
+
+
+def trial_settings(runner: dict) -> dict:
+    return {k: runner.get(k, default) for k, default in TRIAL_SETTINGS.items()}
+
 
 def sim_trial_id(checkpoint_id: str, task: str, seed: int) -> str:
     return f"sim/{checkpoint_id}/{task}/{seed}"
@@ -25,14 +33,15 @@ def sim_trial(catalog_path: str, checkpoint_id: str, checkpoint_path: str, task_
               video: str | None, runner: dict) -> dict:
     """One trial, recorded in the catalog (runs in a worker process of `sim_trials`)."""
     name, options = parse_task(task_spec)
-    make_policy = checkpoint_policy(checkpoint_path, prefix=runner["prefix"], horizon=runner["horizon"],
-                                    operator=runner.get("operator", ""), seed=seed)
+    settings = trial_settings(runner)
+    make_policy = checkpoint_policy(checkpoint_path, prefix=settings["prefix"], horizon=settings["horizon"],
+                                    operator=settings["operator"], seed=seed)
     # cameras render at the training cache's size; the runner resizes them to the policy's input the way the
     # data loader resized the cached frames (INTER_AREA), so the policy sees the same kind of image in both
     image_size = layout.IMAGE_SIZE
     result = run_trial(name, seed, make_policy, video=Path(video) if video else None, image_size=image_size,
-                       render_profile=runner.get("profile", "fast"), task_options=options,
-                       max_seconds=runner.get("max_seconds"))
+                       render_profile=settings["profile"], task_options=options,
+                       max_seconds=settings["max_seconds"])
     row = {"trial_id": sim_trial_id(checkpoint_id, task_spec, seed), "checkpoint_id": checkpoint_id,
            "task": task_spec, "mode": "sim", "seed": seed, "status": "scored", "score": result.score,
            "max_score": result.max_score, "progress": result.progress, "strict_success": result.strict_success,
@@ -64,24 +73,28 @@ def publish_scores(catalog_path: str, checkpoint_ids: list[str], key: str = "sim
 
 def evaluate_checkpoints(checkpoints: dict[str, str], tasks: list[str], trials: int, seed: int, videos: int,
                          runner: dict, workers: int) -> dict:
-    """Checkpoints (id -> folder) × tasks × seeds `seed`.. in sim, skipping what is already scored; rollout MP4s
-    of the first `videos` seeds; then the score table."""
+    """Checkpoints (id -> folder) × tasks × seeds `seed`.. in sim, skipping what is already scored under the same
+    runner settings; rollout MP4s of the first `videos` seeds; then the score table."""
     ws = Workspace.from_env().create()
     catalog = Catalog(ws.catalog_path)
-    todo = []
+    todo, rescored = [], 0
+    wanted = trial_settings(runner)
     for task_spec in tasks:
         done = catalog.scored_sim_trials(list(checkpoints), task_spec)
         for checkpoint_id, path in checkpoints.items():
             if not path:
                 raise ValueError(f"checkpoint {checkpoint_id} was pruned (no files)")
             for s in range(seed, seed + trials):
-                if (checkpoint_id, s) not in done:
+                scored = done.get((checkpoint_id, s))
+                if scored is None or trial_settings(scored) != wanted:
+                    rescored += scored is not None
                     video = None
                     if s - seed < videos:
                         video = str(ws.evals_dir / checkpoint_id / task_spec.replace(":", "_") / f"seed_{s}.mp4")
                     todo.append((checkpoint_id, path, task_spec, s, video))
-    get_run_logger().info("%d sim trials to run (%d checkpoints × %d tasks × %d seeds, the rest already scored)",
-                          len(todo), len(checkpoints), len(tasks), trials)
+    get_run_logger().info("%d sim trials to run (%d checkpoints × %d tasks × %d seeds, the rest already scored); "
+                          "%d of them were scored under other runner settings (%s here) and are run again",
+                          len(todo), len(checkpoints), len(tasks), trials, rescored, wanted)
     results = sim_trials(str(ws.catalog_path), todo, runner, workers) if todo else []
     scores = publish_scores(str(ws.catalog_path), list(checkpoints))
     return {"trials_run": len(results), "scores": scores, "results": results}

@@ -100,7 +100,7 @@ def trained_checkpoint(workspace, tmp_path):
 
 
 @pytest.mark.usefixtures("prefect_harness")
-def test_sim_eval_then_the_sweep_fills_in_only_what_is_missing(workspace, trained_checkpoint):
+def test_sim_eval_then_the_sweep_fills_in_only_what_is_missing_and_other_settings_rerun(workspace, trained_checkpoint):
     from abc_core.sim import EVAL_SEED
     from flows.sim_eval import sim_eval, sim_eval_sweep
 
@@ -120,3 +120,10 @@ def test_sim_eval_then_the_sweep_fills_in_only_what_is_missing(workspace, traine
     assert again["trials_run"] == 1 and again["results"][0]["seed"] == EVAL_SEED + 2
     scores = catalog.rows("SELECT * FROM checkpoint_scores")
     assert scores[0]["trials"] == 3 and scores[0]["mode"] == "sim"
+
+    longer = sim_eval([trained_checkpoint], ["bottles:bottles=1"], trials=2, videos=0, max_seconds=1.5)
+    assert longer["trials_run"] == 2  # scored under another cap: run again, and replaced
+    caps = catalog.rows("SELECT seed, CAST(json_extract(config, '$.max_seconds') AS DOUBLE) AS cap FROM trials "
+                        "ORDER BY seed")
+    assert [c["cap"] for c in caps] == [1.5, 1.5, 1.0]
+    assert catalog.rows("SELECT trials FROM checkpoint_scores") == [{"trials": 3}]
