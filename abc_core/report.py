@@ -99,9 +99,10 @@ def _scores_png(scores: list[dict], path: Path) -> str | None:
     for ax, task in zip(axes[0], tasks, strict=True):
         rows = [s for s in sim if s["task"] == task]
         x = range(len(rows))
-        ax.bar([i - 0.2 for i in x], [r["progress"] for r in rows], 0.4, label="progress", color="#4c72b0")
-        ax.bar([i + 0.2 for i in x], [r["strict_success"] for r in rows], 0.4, label="strict success",
-               color="#55a868")
+        for offset, key, label, colour in ((-0.27, "progress", "progress", "#4c72b0"),
+                                           (0.0, "max_progress", "max progress", "#8172b2"),
+                                           (0.27, "strict_success", "strict success", "#55a868")):
+            ax.bar([i + offset for i in x], [r[key] for r in rows], 0.27, label=label, color=colour)
         ax.set_xticks(list(x), [r["checkpoint_id"] for r in rows], rotation=30, ha="right", fontsize=7)
         ax.set_ylim(0, 1.05)
         ax.set_title(f"sim: {task}", fontsize=10)
@@ -148,7 +149,7 @@ def write_report(data: dict, out_dir: Path, workspace: str = "") -> Path:
         return _IMG.format(src=html.escape(pngs[key]), alt=alt) if pngs.get(key) else ""
 
     t = data["totals"]
-    rates = {"strict_success": percent, "progress": percent, "intervention_ratio": percent,
+    rates = {"strict_success": percent, "progress": percent, "max_progress": percent, "intervention_ratio": percent,
              "sim_before": percent, "sim_after": percent, "hours": hours}
     correlations = [{"pair": k, **{c: v[c] for c in ("n", "pearson_r", "pearson_p", "spearman_r", "spearman_p")}}
                     for k, v in evaluation["correlations"].items()]

@@ -472,10 +472,13 @@ class Catalog(Taxonomy, Editing):
         return {(r["checkpoint_id"], r["seed"]): json.loads(r["config"] or "{}") for r in rows}
 
     def scores(self, checkpoint_ids: Sequence[str] | None = None) -> list[dict]:
-        """Trials, strict success and progress per checkpoint, task and mode (of `checkpoint_ids`, or all)."""
+        """Trials, strict success, progress, successes, mean reward (score) and mean max progress per checkpoint,
+        task and mode (of `checkpoint_ids`, or all)."""
         where, params = _among("checkpoint_id", checkpoint_ids)
         return self.rows(f"SELECT checkpoint_id, task, mode, trials, round(strict_success, 3) AS strict_success, "
-                         f"round(progress, 3) AS progress FROM checkpoint_scores {where} ORDER BY ALL", params)
+                         f"round(progress, 3) AS progress, successes, round(mean_reward, 3) AS mean_reward, "
+                         f"round(max_progress, 3) AS max_progress FROM checkpoint_scores {where} ORDER BY ALL",
+                         params)
 
     def checkpoint_table(self, task: str | None = None) -> list[dict]:
         """One row per (checkpoint, task): sim and real strict success, progress and trials, and the checkpoint's
@@ -508,8 +511,8 @@ class Catalog(Taxonomy, Editing):
                 "r.started_at FROM runs r LEFT JOIN checkpoints c USING (run_id) GROUP BY ALL ORDER BY r.started_at"),
             "metrics": self.rows("SELECT run_id, step, name, value FROM train_metrics WHERE name IN "
                                  "('train_loss', 'val_loss', 'val_action_error') ORDER BY run_id, step"),
-            "scores": self.rows("SELECT checkpoint_id, task, mode, trials, strict_success, progress, duration_s "
-                                "FROM checkpoint_scores ORDER BY checkpoint_id, task, mode"),
+            "scores": self.rows("SELECT checkpoint_id, task, mode, trials, strict_success, progress, max_progress, "
+                                "duration_s FROM checkpoint_scores ORDER BY checkpoint_id, task, mode"),
             "checkpoints": self.checkpoint_table(),
             "queue": self.rows("SELECT checkpoint_id, task, count(*) AS queued FROM trials WHERE mode = 'real' "
                                "AND status = 'queued' GROUP BY ALL ORDER BY ALL"),

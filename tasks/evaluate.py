@@ -12,6 +12,7 @@ from prefect.cache_policies import NONE
 
 from abc_core import layout
 from abc_core.eval.sim import checkpoint_policy, parse_task, rubric_template, run_trial
+from abc_core.video.storage import write_bytes
 from abc_core.workspace import Workspace
 from catalog import Catalog
 from tasks.fanout import fan_out
@@ -44,7 +45,8 @@ def sim_trial(catalog_path: str, checkpoint_id: str, checkpoint_path: str, task_
                        max_seconds=settings["max_seconds"])
     row = {"trial_id": sim_trial_id(checkpoint_id, task_spec, seed), "checkpoint_id": checkpoint_id,
            "task": task_spec, "mode": "sim", "seed": seed, "status": "scored", "score": result.score,
-           "max_score": result.max_score, "progress": result.progress, "strict_success": result.strict_success,
+           "max_score": result.max_score, "progress": result.progress, "max_progress": result.max_progress,
+           "strict_success": result.strict_success,
            "duration_s": result.duration_s, "time_limit_s": result.time_limit_s, "video": result.video,
            "config": json.dumps(runner | {"image_size": image_size})}
     Catalog(Path(catalog_path)).record_trial(row, result.items, rubric_template(name, **options))
@@ -67,8 +69,23 @@ def publish_scores(catalog_path: str, checkpoint_ids: list[str], key: str = "sim
     if not checkpoint_ids:
         return []
     rows = Catalog(Path(catalog_path)).scores(checkpoint_ids)
-    create_table_artifact(key=key, table=rows, description="strict success and progress per checkpoint and task")
+    create_table_artifact(key=key, table=rows, description="strict success, progress, mean reward and mean max "
+                                                            "progress per checkpoint and task")
     return rows
+
+
+def write_summaries(scores: list[dict], evals_dir: Path) -> list[str]:
+    """ABC's evaluation summary of each (checkpoint, task) in sim, as evals/<checkpoint>/<task>/summary.json."""
+    paths = []
+    for s in (s for s in scores if s["mode"] == "sim"):
+        path = evals_dir / s["checkpoint_id"] / s["task"].replace(":", "_") / "summary.json"
+        summary = {"checkpoint_id": s["checkpoint_id"], "task": s["task"], "trials": s["trials"],
+                   "success_rate": s["strict_success"], "num_success": s["successes"],
+                   "mean_reward": s["mean_reward"], "mean_progress": s["progress"],
+                   "mean_max_progress": s["max_progress"]}
+        write_bytes(path, json.dumps(summary, indent=1).encode())
+        paths.append(str(path))
+    return paths
 
 
 def evaluate_checkpoints(checkpoints: dict[str, str], tasks: list[str], trials: int, seed: int, videos: int,
@@ -97,4 +114,5 @@ def evaluate_checkpoints(checkpoints: dict[str, str], tasks: list[str], trials: 
                           len(todo), len(checkpoints), len(tasks), trials, rescored, wanted)
     results = sim_trials(str(ws.catalog_path), todo, runner, workers) if todo else []
     scores = publish_scores(str(ws.catalog_path), list(checkpoints))
-    return {"trials_run": len(results), "scores": scores, "results": results}
+    summaries = write_summaries([s for s in scores if s["task"] in tasks], ws.evals_dir)
+    return {"trials_run": len(results), "scores": scores, "results": results, "summaries": summaries}

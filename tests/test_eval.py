@@ -2,6 +2,7 @@
 flow and the sweep that only fills in what is missing."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +12,8 @@ from abc_core.eval.runner import ChunkingPolicy
 from abc_core.eval.sim import ExpertPolicy, IdlePolicy, SimRobot, parse_task, rubric_template, run_trial
 from abc_core.sim.demos import run_expert
 from abc_core.sim.env import make_env
+from abc_core.sim.tasks.base import set_free_pose
+from abc_core.sim.tasks.bottles import BIN_CENTRE
 from abc_core.video.decode import count_video_frames
 from catalog import Catalog
 
@@ -30,6 +33,25 @@ def test_the_expert_as_a_policy_scores_as_the_expert_does(tmp_path):
 def test_a_do_nothing_policy_scores_zero():
     result = run_trial("mugs", 0, lambda e: IdlePolicy(), image_size=32, max_seconds=2.0)
     assert result.score == 0 and result.max_score == 6 and result.steps == 60 and not result.strict_success
+
+
+class Juggler(IdlePolicy):
+    """Holds still while it drops one of two bottles into the bin by hand, then takes it back out."""
+
+    def __init__(self, env):
+        self.env, self.steps = env, 0
+
+    def act(self, observation: dict) -> np.ndarray:
+        self.steps += 1
+        if self.steps in (3, 50):  # into the bin, then back on the table once it has landed and scored
+            spot = [*BIN_CENTRE, 0.2] if self.steps == 3 else [0.3, BIN_CENTRE[1] + 0.25, 0.05]
+            set_free_pose(self.env.station, "bottle0", spot)
+        return super().act(observation)
+
+
+def test_a_trial_records_its_best_progress_beside_its_last():
+    result = run_trial("bottles", 0, Juggler, image_size=32, task_options={"bottles": 2}, max_seconds=3.0)
+    assert result.progress == 0.0 and result.max_progress == 0.5 and not result.strict_success
 
 
 def test_a_trial_renders_only_the_steps_whose_images_a_policy_reads(monkeypatch):
@@ -114,6 +136,15 @@ def test_sim_eval_then_the_sweep_fills_in_only_what_is_missing_and_other_setting
     assert json.loads(trials[0]["config"])["prefix"] == 1
     items = catalog.rows("SELECT item, points, max_points FROM scores WHERE trial_id = ?", [trials[0]["trial_id"]])
     assert items == [{"item": "bottle0 in bin", "points": trials[0]["score"], "max_points": 1}]
+    assert all(t["max_progress"] >= t["progress"] for t in trials)
+    summary = json.loads(Path(out["summaries"][0]).read_text())  # ABC's evaluation summary, beside the videos
+    assert Path(out["summaries"][0]).parent == workspace.evals_dir / trained_checkpoint / "bottles_bottles=1"
+    assert summary == {"checkpoint_id": trained_checkpoint, "task": "bottles:bottles=1", "trials": 2,
+                       "success_rate": sum(t["strict_success"] for t in trials) / 2,
+                       "num_success": sum(t["strict_success"] for t in trials),
+                       "mean_reward": sum(t["score"] for t in trials) / 2,
+                       "mean_progress": sum(t["progress"] for t in trials) / 2,
+                       "mean_max_progress": sum(t["max_progress"] for t in trials) / 2}
 
     assert sim_eval_sweep(["bottles:bottles=1"], trials=2, max_seconds=1.0)["trials_run"] == 0  # nothing missing
     again = sim_eval_sweep(["bottles:bottles=1"], trials=3, max_seconds=1.0)

@@ -47,6 +47,7 @@ def fill(catalog: Catalog) -> None:
             catalog.record_trial({"trial_id": f"sim/{checkpoint}/bottles/{seed}", "checkpoint_id": checkpoint,
                                   "task": "bottles", "mode": "sim", "seed": seed, "status": "scored", "score": won,
                                   "max_score": 1, "progress": float(won), "strict_success": bool(won),
+                                  "max_progress": float(won or seed == 3),  # seed 3's bottle bounced back out
                                   "duration_s": 9.0, "time_limit_s": 120.0},
                                  {"bottle0 in bin": won}, {"bottle0 in bin": 1})
         for n, trial in enumerate(catalog.queue_real_trials(checkpoint, "bottles", 3, {"bottle0 in bin": 1}, 120)):
@@ -74,8 +75,11 @@ def test_report_renders_the_catalog_in_a_headless_browser(workspace, tmp_path):
     assert f"<td>op-fast</td><td>{fast}</td>" in dom
     for s in catalog.rows("SELECT * FROM checkpoint_scores"):
         row = f"<td>{s['checkpoint_id']}</td><td>{s['task']}</td><td>{s['mode']}</td><td>{s['trials']}</td>" \
-              f"<td>{percent(s['strict_success'])}</td>"
+              f"<td>{percent(s['strict_success'])}</td><td>{percent(s['progress'])}</td>" \
+              f"<td>{percent(s['max_progress'])}</td>"
         assert row in dom, row
+    assert f"<td>base/step_0000020</td><td>bottles</td><td>sim</td><td>4</td><td>{percent(0.25)}</td>" \
+           f"<td>{percent(0.25)}</td><td>{percent(0.5)}</td>" in dom  # max progress counts the bounced bottle
     assert "<td>tuned/step_0000020</td><td>bottles</td><td>1</td>" in dom  # one real trial still queued
     assert f"<td>{percent(0.35)}</td><td>{percent(0.25)}</td><td>{percent(0.75)}</td>" in dom  # the DAgger round
     assert "no real trials scored yet" not in dom  # both checkpoints have real scores: sim↔real is filled in

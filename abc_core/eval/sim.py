@@ -124,6 +124,7 @@ class TrialResult:
     duration_s: float
     steps: int
     time_limit_s: float
+    max_progress: float = 0.0  #: the best progress of any step (ABC's "max progress"), where `progress` is the last
     timings: Timings = field(default_factory=Timings)
     video: str | None = None
 
@@ -151,7 +152,13 @@ def run_trial(task: str, seed: int, make_policy: Callable[[SimEnv], Policy], *, 
         robot.start(seed)
         policy = make_policy(env)
         limit = round(min(env.task.time_limit_s, max_seconds or float("inf")) * 30)
-        trace = run_episode(robot, policy, limit, on_step=lambda _: robot.info.done)
+        best = [0.0]
+
+        def step_done(_) -> bool:
+            best[0] = max(best[0], robot.info.rubric.progress)
+            return robot.info.done
+
+        trace = run_episode(robot, policy, limit, on_step=step_done)
     finally:
         if recorder is not None:
             recorder.close()
@@ -161,7 +168,7 @@ def run_trial(task: str, seed: int, make_policy: Callable[[SimEnv], Policy], *, 
     timings.policy = trace.timings.policy
     r = info.rubric
     return TrialResult(task, seed, dict(r.items), r.score, r.max_score, r.progress, r.strict_success, info.time_s,
-                       info.step, info.time_limit_s, timings, str(video) if video else None)
+                       info.step, info.time_limit_s, best[0], timings, str(video) if video else None)
 
 
 def checkpoint_policy(checkpoint: str | Path, prefix: int = 1, horizon: int = 8, operator: str = "",
