@@ -30,6 +30,11 @@ def sim_trial_id(checkpoint_id: str, task: str, seed: int) -> str:
     return f"sim/{checkpoint_id}/{task}/{seed}"
 
 
+def trials_dir(evals_dir: Path, checkpoint_id: str, task: str) -> Path:
+    """Where a checkpoint's trials of a task keep their videos and summary."""
+    return evals_dir / checkpoint_id / task.replace(":", "_")
+
+
 def sim_trial(catalog_path: str, checkpoint_id: str, checkpoint_path: str, task_spec: str, seed: int,
               video: str | None, runner: dict) -> dict:
     """One trial, recorded in the catalog (runs in a worker process of `sim_trials`)."""
@@ -46,8 +51,8 @@ def sim_trial(catalog_path: str, checkpoint_id: str, checkpoint_path: str, task_
     row = {"trial_id": sim_trial_id(checkpoint_id, task_spec, seed), "checkpoint_id": checkpoint_id,
            "task": task_spec, "mode": "sim", "seed": seed, "status": "scored", "score": result.score,
            "max_score": result.max_score, "progress": result.progress, "max_progress": result.max_progress,
-           "strict_success": result.strict_success,
-           "duration_s": result.duration_s, "time_limit_s": result.time_limit_s, "video": result.video,
+           "strict_success": result.strict_success, "duration_s": result.duration_s,
+           "time_limit_s": result.time_limit_s, "video": result.video,
            "config": json.dumps(runner | {"image_size": image_size})}
     Catalog(Path(catalog_path)).record_trial(row, result.items, rubric_template(name, **options))
     t = result.timings
@@ -78,7 +83,7 @@ def write_summaries(scores: list[dict], evals_dir: Path) -> list[str]:
     """ABC's evaluation summary of each (checkpoint, task) in sim, as evals/<checkpoint>/<task>/summary.json."""
     paths = []
     for s in (s for s in scores if s["mode"] == "sim"):
-        path = evals_dir / s["checkpoint_id"] / s["task"].replace(":", "_") / "summary.json"
+        path = trials_dir(evals_dir, s["checkpoint_id"], s["task"]) / "summary.json"
         summary = {"checkpoint_id": s["checkpoint_id"], "task": s["task"], "trials": s["trials"],
                    "success_rate": s["strict_success"], "num_success": s["successes"],
                    "mean_reward": s["mean_reward"], "mean_progress": s["progress"],
@@ -107,7 +112,7 @@ def evaluate_checkpoints(checkpoints: dict[str, str], tasks: list[str], trials: 
                     rescored += scored is not None
                     video = None
                     if s - seed < videos:
-                        video = str(ws.evals_dir / checkpoint_id / task_spec.replace(":", "_") / f"seed_{s}.mp4")
+                        video = str(trials_dir(ws.evals_dir, checkpoint_id, task_spec) / f"seed_{s}.mp4")
                     todo.append((checkpoint_id, path, task_spec, s, video))
     get_run_logger().info("%d sim trials to run (%d checkpoints × %d tasks × %d seeds, the rest already scored); "
                           "%d of them were scored under other runner settings (%s here) and are run again",
