@@ -33,7 +33,7 @@ from bench.machine import machine_load
 
 def tiny_checkpoint(root: Path) -> Path:
     torch.manual_seed(0)
-    policy = ABCPolicy(preset("tiny"))
+    policy = ABCPolicy(preset("tiny", aux_state_weight=0.0))  # untrained: no environment state to regress
     unit = Stats(np.zeros(layout.DIM), np.ones(layout.DIM), np.zeros(layout.DIM), np.ones(layout.DIM))
     norm = root / "norm_stats.json"
     norm.write_text(json.dumps(NormStats(unit, unit).to_json()))

@@ -69,7 +69,8 @@ class Blindfold(nn.Module):
 
 
 def privileged_policy(bottles: int) -> ABCPolicy:
-    config = replace(preset("tiny"), state_dim=layout.DIM + POSE_DIM * bottles,
+    # no images: no environment state to regress from them
+    config = replace(preset("tiny", aux_state_weight=0.0), state_dim=layout.DIM + POSE_DIM * bottles,
                      vision=ViTConfig(image_size=BLANK, patch=BLANK, width=64, depth=1, heads=1))
     return ABCPolicy(config, vision=Blindfold(64))
 

@@ -32,7 +32,7 @@ from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef, make_loa
 from abc_core.data.norm import compute_norm_stats
 from abc_core.formats import recorder, synthetic
 from abc_core.formats.source import source_uri
-from abc_core.models.policy import HEAD_PRESETS, ABCPolicy, count_parameters, preset
+from abc_core.models.policy import HEAD_PRESETS, ABCPolicy, PolicyConfig, count_parameters, preset
 from abc_core.models.vit import VIT_PRESETS
 from abc_core.train.loop import cpu_has_amx_bf16
 from abc_core.video.cache import CacheEpisode, write_episode
@@ -40,6 +40,12 @@ from bench.machine import machine_load
 
 PAPER_XL = {"backbone": 0.329, "head": 0.349, "total": 0.678}
 BUSY = "import torch\ntorch.set_num_threads(2)\na = torch.randn(512, 512)\nwhile True:\n    a = (a @ a).tanh()\n"
+
+
+def tiny() -> PolicyConfig:
+    """The tiny preset as it trains on this benchmark's synthetic episodes, which record no environment state (the
+    training loop then drops the auxiliary state target, as here)."""
+    return preset("tiny", aux_state_weight=0.0)
 
 
 def cache_episodes(root: Path) -> tuple[list[EpisodeRef], object]:
@@ -55,7 +61,7 @@ def cache_episodes(root: Path) -> tuple[list[EpisodeRef], object]:
 def training_rate(refs, norm, workers: int, steps: int, trunk_dtype: torch.dtype | None = None
                   ) -> tuple[float, float]:
     torch.manual_seed(0)
-    policy = ABCPolicy(preset("tiny"))
+    policy = ABCPolicy(tiny())
     policy.vision.trunk_dtype = trunk_dtype
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=0.01)
     data = ChunkDataset(refs, norm, DataConfig(image_size=policy.config.vision.image_size))
@@ -118,7 +124,7 @@ def inference_ms(policy: ABCPolicy, cached: bool, repeats: int = 5) -> float:
 def flops(name: str) -> dict[str, float]:
     """Training TFLOPs per sample (3 × forward) for the backbone on three 224 px views and for the rest."""
     with torch.device("meta"):
-        policy = ABCPolicy(preset(name, **({} if name == "tiny" else {"vision": VIT_PRESETS["dinov3-B"]})))
+        policy = ABCPolicy(tiny() if name == "tiny" else preset(name, vision=VIT_PRESETS["dinov3-B"]))
         size = policy.config.vision.image_size
         images = torch.zeros(1, 3, 3, size, size)
         batch = {"images": images, "state": torch.zeros(1, 14), "actions": torch.zeros(1, policy.config.chunk, 14),
@@ -167,7 +173,7 @@ def main() -> None:
         speed.add_row("  (precision auto on this CPU)", auto)
         torch.set_num_threads(before)
     torch.manual_seed(0)
-    policy = ABCPolicy(preset("tiny")).eval()
+    policy = ABCPolicy(tiny()).eval()
     speed.add_row("inference ms/chunk, eager, vision features cached", f"{inference_ms(policy, True):.1f}")
     speed.add_row("inference ms/chunk, eager, recomputed every step", f"{inference_ms(policy, False):.1f}")
     if not args.no_compile:
@@ -183,7 +189,7 @@ def main() -> None:
         sizes.add_column(column)
     for name in HEAD_PRESETS:
         with torch.device("meta"):
-            p = ABCPolicy(preset(name, **({} if name == "tiny" else {"vision": VIT_PRESETS["dinov3-B"]})))
+            p = ABCPolicy(tiny() if name == "tiny" else preset(name, vision=VIT_PRESETS["dinov3-B"]))
         backbone, total = count_parameters(p.vision), count_parameters(p)
         text = count_parameters(p.text)
         f = flops(name)
