@@ -43,10 +43,8 @@ def trial_cap(catalog, checkpoint: str, spec: str, trials: int, asked: float | N
     trials, so that they are not run again (a trial scored under another cap is), else bench.learning's."""
     if asked is not None:
         return asked
-    caps = {r["cap"] for r in catalog.rows(
-        "SELECT CAST(json_extract(config, '$.max_seconds') AS DOUBLE) AS cap FROM trials WHERE checkpoint_id = ? "
-        "AND task = ? AND mode = 'sim' AND status = 'scored' AND seed >= ? AND seed < ?",
-        [checkpoint, spec, EVAL_SEED, EVAL_SEED + trials])}
+    caps = {settings.get("max_seconds") for (_, seed), settings in catalog.scored_sim_trials([checkpoint], spec).items()
+            if EVAL_SEED <= seed < EVAL_SEED + trials}
     return caps.pop() if len(caps) == 1 else SECONDS
 
 

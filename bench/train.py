@@ -48,6 +48,11 @@ def tiny() -> PolicyConfig:
     return preset("tiny", aux_state_weight=0.0)
 
 
+def sized(name: str) -> PolicyConfig:
+    """A preset as the size tables count it: the paper's sizes with the DINOv3 ViT-B backbone."""
+    return tiny() if name == "tiny" else preset(name, vision=VIT_PRESETS["dinov3-B"])
+
+
 def cache_episodes(root: Path) -> tuple[list[EpisodeRef], object]:
     folders = synthetic.write_dataset(root / "raw", episodes=3, seconds=6.0, size=(320, 240), seed=7)
     refs = []
@@ -86,7 +91,8 @@ def training_rate(refs, norm, workers: int, steps: int, trunk_dtype: torch.dtype
     return steps * 8 / total, waited / total
 
 
-def threaded_rate(refs, norm, threads: int, busy: bool, steps: int) -> float:
+def threaded_rate(refs, norm, threads: int, busy: bool, steps: int, trunk_dtype: torch.dtype | None = None
+                  ) -> float:
     """Training samples/s with `threads` torch threads, alone or beside a busy process."""
     other = subprocess.Popen([sys.executable, "-c", BUSY]) if busy else None
     before = torch.get_num_threads()
@@ -94,7 +100,7 @@ def threaded_rate(refs, norm, threads: int, busy: bool, steps: int) -> float:
         if other:
             time.sleep(2)  # the other process is up and spinning
         torch.set_num_threads(threads)
-        return training_rate(refs, norm, 0, steps)[0]
+        return training_rate(refs, norm, 0, steps, trunk_dtype)[0]
     finally:
         torch.set_num_threads(before)
         if other:
@@ -124,7 +130,7 @@ def inference_ms(policy: ABCPolicy, cached: bool, repeats: int = 5) -> float:
 def flops(name: str) -> dict[str, float]:
     """Training TFLOPs per sample (3 × forward) for the backbone on three 224 px views and for the rest."""
     with torch.device("meta"):
-        policy = ABCPolicy(tiny() if name == "tiny" else preset(name, vision=VIT_PRESETS["dinov3-B"]))
+        policy = ABCPolicy(sized(name))
         size = policy.config.vision.image_size
         images = torch.zeros(1, 3, 3, size, size)
         batch = {"images": images, "state": torch.zeros(1, 14), "actions": torch.zeros(1, policy.config.chunk, 14),
@@ -164,14 +170,10 @@ def main() -> None:
                 rate = threaded_rate(refs, norm, threads, busy, args.steps)
                 speed.add_row(f"training samples/s, {threads} torch thread{'s' * (threads > 1)}, {where}",
                               f"{rate:.1f}")
-        before = torch.get_num_threads()
-        torch.set_num_threads(1)
-        auto = "bf16 convolutions" if cpu_has_amx_bf16() else "fp32"
         for name, dtype in (("fp32", None), ("the ResNet's convolutions in bf16", torch.bfloat16)):
-            rate = training_rate(refs, norm, 0, args.steps, dtype)[0]
+            rate = threaded_rate(refs, norm, 1, False, args.steps, dtype)
             speed.add_row(f"training samples/s, 1 thread, {name}", f"{rate:.1f}")
-        speed.add_row("  (precision auto on this CPU)", auto)
-        torch.set_num_threads(before)
+        speed.add_row("  (precision auto on this CPU)", "bf16 convolutions" if cpu_has_amx_bf16() else "fp32")
     torch.manual_seed(0)
     policy = ABCPolicy(tiny()).eval()
     speed.add_row("inference ms/chunk, eager, vision features cached", f"{inference_ms(policy, True):.1f}")
@@ -189,7 +191,7 @@ def main() -> None:
         sizes.add_column(column)
     for name in HEAD_PRESETS:
         with torch.device("meta"):
-            p = ABCPolicy(tiny() if name == "tiny" else preset(name, vision=VIT_PRESETS["dinov3-B"]))
+            p = ABCPolicy(sized(name))
         backbone, total = count_parameters(p.vision), count_parameters(p)
         text = count_parameters(p.text)
         f = flops(name)
