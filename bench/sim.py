@@ -1,8 +1,9 @@
 """ABC-Sim benchmark: `python -m bench.sim [--seeds 10] [--image-size 224] [--success-only [--json F]]`.
 
 Measured in one run and printed as tables, with the machine's load at start and end:
-1. control steps/s (30 Hz steps of 8 physics substeps at 240 Hz) on the bottles scene with six bottles, without
-   rendering and with the three cameras rendered after every step (fast profile);
+1. control steps/s (30 Hz steps of 8 physics substeps at 240 Hz) per task (its first variant in the success table:
+   bottles with one bottle), without rendering and with the three cameras rendered after every step (fast
+   profile): the slowest task is the one that limits sim-eval;
 2. three-camera observations/s per render profile (fast, quality) at the image size;
 3. expert episodes/minute per task: physics only (what the success table costs), and recorded (rendered at the
    image size and encoded to the recorder format, one process, one episode per task);
@@ -33,15 +34,16 @@ from abc_core.sim.experts import EXPERTS, STYLES
 from abc_core.sim.station import HOME
 from bench.machine import machine_load
 
-VARIANTS = {"bottles": [{"bottles": 1}, {"bottles": 6}], "mugs": [{}], "dishrack": [{}]}
+VARIANTS = {"bottles": [{"bottles": 1}, {"bottles": 6}], "mugs": [{}], "dishrack": [{}], "chess": [{}, {"pieces": 8}],
+            "spell": [{}, {"word": "robot"}]}
 
 
 def variant_name(task: str, options: dict) -> str:
     return task + "".join(f" ({v} {k})" for k, v in options.items())
 
 
-def control_rate(render: bool, image_size: int, seconds: float = 5.0) -> float:
-    env = make_env("bottles", 0, "fast", image_size, render=render, bottles=6)
+def control_rate(task: str, options: dict, render: bool, image_size: int, seconds: float = 3.0) -> float:
+    env = make_env(task, 0, "fast", image_size, render=render, **options)
     env.reset()
     wave = np.zeros(14)
     steps, start = 0, time.perf_counter()
@@ -132,8 +134,10 @@ def main() -> None:
     rates = Table(title=f"ABC-Sim speed on this CPU ({size}×{size} cameras)")
     for column in ("measure", "value"):
         rates.add_column(column)
-    rates.add_row("control steps/s, physics only (bottles, 6)", f"{control_rate(False, size):.0f}")
-    rates.add_row("control steps/s, rendering 3 cameras (fast)", f"{control_rate(True, size):.1f}")
+    for task in EXPERTS:
+        options = VARIANTS.get(task, [{}])[0]
+        rates.add_row(f"control steps/s, physics only / rendering 3 cameras (fast): {variant_name(task, options)}",
+                      f"{control_rate(task, options, False, size):.0f} / {control_rate(task, options, True, size):.1f}")
     for profile in ("fast", "quality"):
         rates.add_row(f"3-camera observations/s, {profile}", f"{observation_rate(profile, size):.1f}")
 

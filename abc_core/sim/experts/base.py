@@ -14,11 +14,12 @@ import numpy as np
 
 from abc_core import layout
 from abc_core.sim.ik import BimanualIK
-from abc_core.sim.station import HOME, SIDES, Station
+from abc_core.sim.station import CENTRE_Y, HOME, SIDES, Station
 
 Step = tuple[np.ndarray, str]  # (action14, subtask label)
 GRIP = {side: i for side, i in zip(SIDES, layout.GRIPPER_INDICES, strict=True)}
 ARM = {"left": np.r_[layout.LEFT_ARM], "right": np.r_[layout.RIGHT_ARM]}
+BASE = {"left": np.r_[0.0, 0.0], "right": np.r_[0.0, 2 * CENTRE_Y]}  #: each arm's base on the table (x, y)
 
 
 @dataclass(frozen=True)

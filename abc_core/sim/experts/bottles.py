@@ -7,11 +7,10 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from abc_core.sim.experts.base import Driver, Step, pose
+from abc_core.sim.experts.base import BASE, Driver, Step, pose
 from abc_core.sim.station import CENTRE_Y, SIDES
 from abc_core.sim.tasks.bottles import BIN_CENTRE, BIN_HEIGHT, BOTTLE_RADIUS, Bottles
 
-BASE = {"left": np.r_[0.0, 0.0], "right": np.r_[0.0, 2 * CENTRE_Y]}
 GRASP_Z = 0.006  # tool point above the table when closing on a lying bottle (the pads reach 8-52 mm above it)
 CARRY_Z = BIN_HEIGHT + 0.16
 TRIES = 3

@@ -12,7 +12,7 @@ import mink
 import numpy as np
 
 from abc_core import layout
-from abc_core.sim.experts.base import Driver, Step, min_jerk, pose
+from abc_core.sim.experts.base import BASE, Driver, Step, min_jerk, pose
 from abc_core.sim.station import CENTRE_Y
 from abc_core.sim.tasks.dishrack import (
     FOOT_HEIGHT,
@@ -28,7 +28,6 @@ from abc_core.sim.tasks.dishrack import (
     Dishrack,
 )
 
-BASE = {"left": np.r_[0.0, 0.0, 0.0], "right": np.r_[0.0, 2 * CENTRE_Y, 0.0]}
 TILT = np.radians(30)  # the hand's downward tilt when sliding under the rim (shallower is out of reach near the base)
 TIP_END = np.radians(88)  # the hand's tilt when the plate stands on edge (straight down is a wrist singularity)
 INSIDE = 0.037  # how far inside the rim the tool point goes: the lower finger gets under it within ±12 mm

@@ -13,11 +13,9 @@ from collections.abc import Iterator
 import mink
 import numpy as np
 
-from abc_core.sim.experts.base import Driver, Step, pose
-from abc_core.sim.station import CENTRE_Y
+from abc_core.sim.experts.base import BASE, Driver, Step, pose
 from abc_core.sim.tasks.mugs import MUG_RADIUS, Mugs
 
-BASE = {"left": np.r_[0.0, 0.0], "right": np.r_[0.0, 2 * CENTRE_Y]}
 PAD_BEHIND_TCP = 0.024  # the pads' centre lies this far behind the tool point, along the approach
 FORWARD, BACK = np.radians(25), np.radians(115)  # the tilts (from forward-horizontal, down) a quarter turn joins
 MAX_YAW = np.radians(55)  # how far the hand turns from the direction out of the arm's base

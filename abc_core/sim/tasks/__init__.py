@@ -5,12 +5,16 @@ from __future__ import annotations
 
 from abc_core.sim.tasks.base import Rubric, SimTask
 from abc_core.sim.tasks.bottles import Bottles
+from abc_core.sim.tasks.chess import Chess
 from abc_core.sim.tasks.dishrack import Dishrack
+from abc_core.sim.tasks.handover import Handover
 from abc_core.sim.tasks.mugs import Mugs
+from abc_core.sim.tasks.spell import Spell
 
-TASKS: dict[str, type[SimTask]] = {"bottles": Bottles, "mugs": Mugs, "dishrack": Dishrack}
+TASKS: dict[str, type[SimTask]] = {"bottles": Bottles, "mugs": Mugs, "dishrack": Dishrack, "chess": Chess,
+                                   "spell": Spell, "handover": Handover}
 #: ABC-Sim's other tasks, to be registered as they are built.
-PLANNED = ("sweep", "hang_mug", "chess", "spell_abc", "markers_drawer", "pour_beads", "handover")
+PLANNED = ("sweep", "hang_mug", "markers_drawer", "pour_beads")
 
 
 def make_task(name: str, **options) -> SimTask:

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from abc_core.sim.station import Station, StationConfig, build_spec
+from abc_core.sim.station import SIDES, Station, StationConfig, build_spec
 
 
 @dataclass(frozen=True)
@@ -73,3 +73,15 @@ def set_free_pose(station: Station, joint: str, pos, quat=(1, 0, 0, 0)) -> None:
     station.data.qpos[adr: adr + 7] = [*pos, *quat]
     vadr = station.model.joint(joint).dofadr[0]
     station.data.qvel[vadr: vadr + 6] = 0
+
+
+def touching_pads(station: Station, body: str, sides=SIDES) -> bool:
+    """Whether any grip pad of `sides` is in contact with `body`."""
+    model, data = station.model, station.data
+    target = model.body(body).id
+    pads = {model.geom(f"{side}_{finger}_pad").id for side in sides for finger in ("tip_left", "tip_right")}
+    for c in data.contact[: data.ncon]:
+        g1, g2 = int(c.geom1), int(c.geom2)
+        if (g1 in pads and model.geom_bodyid[g2] == target) or (g2 in pads and model.geom_bodyid[g1] == target):
+            return True
+    return False

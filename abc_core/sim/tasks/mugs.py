@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
-from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose
+from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose, touching_pads
 
 MUG_RADIUS, MUG_HEIGHT = 0.035, 0.09  # outside of the cup; the open gripper's pads are 94 mm apart
 WALL, BASE = 0.005, 0.006  # thickness of the cup's wall and of its bottom
@@ -90,14 +90,7 @@ class Mugs(SimTask):
 
     def touching_pads(self, station: Station, i: int, sides=SIDES) -> bool:
         """Whether any grip pad of `sides` is in contact with mug `i`."""
-        model, data = station.model, station.data
-        mug = model.body(f"mug{i}").id
-        pads = {model.geom(f"{side}_{finger}_pad").id for side in sides for finger in ("tip_left", "tip_right")}
-        for c in data.contact[: data.ncon]:
-            g1, g2 = int(c.geom1), int(c.geom2)
-            if (g1 in pads and model.geom_bodyid[g2] == mug) or (g2 in pads and model.geom_bodyid[g1] == mug):
-                return True
-        return False
+        return touching_pads(station, f"mug{i}", sides)
 
     def upright(self, station: Station, i: int, within_deg: float = UPRIGHT_DEG) -> bool:
         return self.axis(station, i)[2] >= np.cos(np.radians(within_deg))
