@@ -35,7 +35,7 @@ from abc_core.sim.station import HOME
 from bench.machine import machine_load
 
 VARIANTS = {"bottles": [{"bottles": 1}, {"bottles": 6}], "mugs": [{}], "dishrack": [{}], "chess": [{}, {"pieces": 8}],
-            "spell": [{}, {"word": "robot"}]}
+            "spell": [{}, {"word": "robot"}], "sweep": [{}, {"scraps": 8}]}
 
 
 def variant_name(task: str, options: dict) -> str:

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 
-from abc_core.sim.experts import bottles, chess, dishrack, handover, mugs, spell
+from abc_core.sim.experts import bottles, chess, dishrack, handover, mugs, spell, sweep
 from abc_core.sim.experts.base import STYLES, Driver, Step, Style, style
 
 EXPERTS: dict[str, Callable[..., Iterator[Step]]] = {
     "bottles": bottles.demonstrate, "mugs": mugs.demonstrate, "dishrack": dishrack.demonstrate,
-    "chess": chess.demonstrate, "spell": spell.demonstrate, "handover": handover.demonstrate}
+    "chess": chess.demonstrate, "spell": spell.demonstrate, "handover": handover.demonstrate,
+    "sweep": sweep.demonstrate}
 
 
 def expert_for(task: str) -> Callable[..., Iterator[Step]]:

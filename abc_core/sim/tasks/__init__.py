@@ -10,11 +10,12 @@ from abc_core.sim.tasks.dishrack import Dishrack
 from abc_core.sim.tasks.handover import Handover
 from abc_core.sim.tasks.mugs import Mugs
 from abc_core.sim.tasks.spell import Spell
+from abc_core.sim.tasks.sweep import Sweep
 
 TASKS: dict[str, type[SimTask]] = {"bottles": Bottles, "mugs": Mugs, "dishrack": Dishrack, "chess": Chess,
-                                   "spell": Spell, "handover": Handover}
+                                   "spell": Spell, "handover": Handover, "sweep": Sweep}
 #: ABC-Sim's other tasks, to be registered as they are built.
-PLANNED = ("sweep", "hang_mug", "markers_drawer", "pour_beads")
+PLANNED = ("hang_mug", "markers_drawer", "pour_beads")
 
 
 def make_task(name: str, **options) -> SimTask:
