@@ -46,3 +46,23 @@ def settle(task, station, seconds: float = 1.0, action=None) -> None:
     for _ in range(int(seconds * 30)):
         station.step(HOME if action is None else action)
         task.observe(station)
+
+
+def demonstrate_on(task, station, seed: int, style_name: str):
+    """Reset `task` to `seed` and step its expert in `style_name` to the end, latching events as the env does; then
+    let the scene settle for half a second. Returns (the subtask labels seen, steps taken, the driver)."""
+    import numpy as np
+
+    from abc_core.sim.experts import Driver, expert_for, style
+    from abc_core.sim.station import HOME
+
+    task.reset(station, seed, HOME)
+    driver = Driver(station, style(style_name), np.random.default_rng(seed))
+    labels, steps = set(), 0
+    for action, label in expert_for(task.name)(task, driver):
+        station.step(action)
+        task.observe(station)
+        labels.add(label)
+        steps += 1
+    settle(task, station, 0.5, driver.command)
+    return labels, steps, driver

@@ -3,11 +3,10 @@ let go of), its demonstrator in every style, and its demonstrations through the 
 
 import numpy as np
 import pytest
-from conftest import settle
+from conftest import demonstrate_on, settle
 
 from abc_core.sim.demos import generate
-from abc_core.sim.experts.base import HOME, Driver, style
-from abc_core.sim.experts.chess import demonstrate
+from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y
 from abc_core.sim.tasks import make_task
 from abc_core.sim.tasks.base import set_free_pose
@@ -83,15 +82,7 @@ def test_pieces_set_by_hand_score_only_upright_on_a_square_of_their_kind(chess):
 @pytest.mark.parametrize("name", ["careful", "fast", "sloppy"])
 def test_the_expert_sets_up_the_pieces(chess, name):
     task, station = chess
-    task.reset(station, seed=0, joints14=HOME)
-    driver = Driver(station, style(name), np.random.default_rng(0))
-    labels, steps = set(), 0
-    for action, label in demonstrate(task, driver):
-        station.step(action)
-        task.observe(station)
-        labels.add(label)
-        steps += 1
-    settle(task, station, 0.5, driver.command)
+    labels, steps, driver = demonstrate_on(task, station, 0, name)
     r = task.rubric(station)
     assert r.strict_success, r.items
     assert steps / 30 < task.time_limit_s

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import settle
+from conftest import demonstrate_on, settle
 
 from abc_core.sim.experts.base import HOME, Driver, style
 from abc_core.sim.experts.mugs import demonstrate
@@ -83,14 +83,7 @@ def test_a_mug_grasped_and_dropped_upside_down_scores_only_grasped(mugs):
 @pytest.mark.parametrize("name", ["careful", "fast", "sloppy"])
 def test_expert_turns_both_mugs_right_side_up(mugs, name):
     task, station = mugs
-    task.reset(station, seed=0, joints14=HOME)
-    driver = Driver(station, style(name), np.random.default_rng(0))
-    labels, steps = set(), 0
-    for action, label in demonstrate(task, driver):
-        station.step(action)
-        task.observe(station)
-        labels.add(label)
-        steps += 1
+    labels, steps, driver = demonstrate_on(task, station, 0, name)
     r = task.rubric(station)
     assert r.strict_success, r.items
     assert steps / 30 < task.time_limit_s

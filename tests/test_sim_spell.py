@@ -4,12 +4,11 @@ and for other words, and its demonstrations through the data pipeline."""
 
 import numpy as np
 import pytest
-from conftest import settle
+from conftest import demonstrate_on, settle
 
 from abc_core.sim.demos import generate
 from abc_core.sim.env import make_env
-from abc_core.sim.experts.base import HOME, Driver, style
-from abc_core.sim.experts.spell import demonstrate
+from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y, TABLE_TOP
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.spell import BLOCK, SLOT, Spell, glyph, rectangles
@@ -104,15 +103,7 @@ def test_blocks_set_by_hand_score_their_slots_and_the_word_only_aligned(spell):
 @pytest.mark.parametrize("name", ["careful", "fast", "sloppy"])
 def test_the_expert_spells_the_word(spell, name):
     task, station = spell
-    task.reset(station, seed=0, joints14=HOME)
-    driver = Driver(station, style(name), np.random.default_rng(0))
-    labels, steps = set(), 0
-    for action, label in demonstrate(task, driver):
-        station.step(action)
-        task.observe(station)
-        labels.add(label)
-        steps += 1
-    settle(task, station, 0.5, driver.command)
+    labels, steps, driver = demonstrate_on(task, station, 0, name)
     r = task.rubric(station)
     assert r.strict_success, r.items
     assert steps / 30 < task.time_limit_s

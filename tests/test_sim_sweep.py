@@ -4,11 +4,10 @@ the data pipeline."""
 
 import numpy as np
 import pytest
-from conftest import settle
+from conftest import demonstrate_on, settle
 
 from abc_core.sim.demos import generate
-from abc_core.sim.experts.base import HOME, Driver, style
-from abc_core.sim.experts.sweep import demonstrate
+from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.sweep import AREA_CENTRE, AREA_HALF, SCRAP_HALF, Sweep
@@ -65,15 +64,7 @@ def test_scraps_put_by_hand_score_only_inside_the_area(sweep):
 @pytest.mark.parametrize("name", ["careful", "fast", "sloppy"])
 def test_the_expert_sweeps_every_scrap_into_the_area(sweep, name):
     task, station = sweep
-    task.reset(station, seed=0, joints14=HOME)
-    driver = Driver(station, style(name), np.random.default_rng(0))
-    labels, steps = set(), 0
-    for action, label in demonstrate(task, driver):
-        station.step(action)
-        task.observe(station)
-        labels.add(label)
-        steps += 1
-    settle(task, station, 0.5, driver.command)
+    labels, steps, driver = demonstrate_on(task, station, 0, name)
     r = task.rubric(station)
     assert r.strict_success, r.items
     assert steps / 30 < task.time_limit_s

@@ -1,4 +1,4 @@
-"""Picking a small object from above and setting it down at a place, as the chess and spell demonstrators do it:
+"""Picking an object from above and setting it down at a place, as the chess, spell and handover demonstrators do:
 reach over the object, come down along the tool's axis, close, lift straight up; then, having seen where the object
 sits between the pads, carry it over its place (turned about the vertical if asked), lower it until it nearly
 touches, let go and back off upwards."""
@@ -44,7 +44,7 @@ def pick_and_place(driver: Driver, side: str, body: str, grasp_at: np.ndarray, a
     if driver.reach_error(side, pose(grasp_at, rot)) > REACHED:
         rot = driver.grasp_rotation(side, grasp_at, across, BASE[side])
     if (yield from pick(driver, side, body, grasp_at, rot, label, opening)):
-        yield from place(driver, side, body, place_at, rot, yaw, label)
+        yield from place(driver, side, body, place_at, rot, turned(rot, yaw), label)
 
 
 def pick(driver: Driver, side: str, body: str, grasp_at: np.ndarray, rot: mink.SO3, label: str = "object",
@@ -75,22 +75,22 @@ def pick(driver: Driver, side: str, body: str, grasp_at: np.ndarray, rot: mink.S
     return False
 
 
-def place(driver: Driver, side: str, body: str, place_at: np.ndarray, rot: mink.SO3, yaw: float = 0.0,
+def place(driver: Driver, side: str, body: str, place_at: np.ndarray, rot: mink.SO3, carry: mink.SO3 | None = None,
           label: str = "object") -> Iterator[Step]:
     """Carry `body`, held in `side`'s pads with the hand turned `rot`, until its origin is at `place_at`, the hand
-    turned by a further `yaw` about the vertical on the way; let go and back off straight up."""
+    turned to `carry` (by default `rot`) on the way; let go and back off straight up."""
     station, style = driver.station, driver.style
+    carry = carry or rot
     # where the object hangs from the tool point, seen once the hand is still; turning the hand turns it too
     yield from driver.hold("lift", STILL_S)
     held = station.data.body(body).xpos - station.site_pose(f"tcp_{side}")[0]
-    carry_rot = turned(rot, yaw)
-    offset = turned(held, yaw)
+    offset = carry.as_matrix() @ rot.as_matrix().T @ held
     target = driver.aim(place_at) - offset
     target[2] = place_at[2] - offset[2]  # heights from the place itself: aim noise only across the table
-    yield from driver.move(f"move {label} over place", 1.3, {side: pose(target + [0, 0, HOVER + LIFT / 2], carry_rot)})
-    yield from driver.move("place", 0.8, {side: pose(target + [0, 0, HOVER], carry_rot)})
-    yield from driver.move("place", 0.8, {side: pose(target + [0, 0, DROP], carry_rot)})
+    yield from driver.move(f"move {label} over place", 1.3, {side: pose(target + [0, 0, HOVER + LIFT / 2], carry)})
+    yield from driver.move("place", 0.8, {side: pose(target + [0, 0, HOVER], carry)})
+    yield from driver.move("place", 0.8, {side: pose(target + [0, 0, DROP], carry)})
     yield from driver.hold("place", max(STILL_S, style.settle_s / 2))
     yield from driver.move("release", 0.3, grip={side: RELEASE_GRIP})
     yield from driver.hold("release", style.settle_s)
-    yield from driver.move("retreat", 0.6, {side: pose(target + [0, 0, HOVER], carry_rot)})  # straight up
+    yield from driver.move("retreat", 0.6, {side: pose(target + [0, 0, HOVER], carry)})  # straight up

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from abc_core.sim.station import SIDES, Station, StationConfig, build_spec
+from abc_core.sim.station import CENTRE_Y, SIDES, Station, StationConfig, build_spec
 
 
 @dataclass(frozen=True)
@@ -85,3 +85,15 @@ def touching_pads(station: Station, body: str, sides=SIDES) -> bool:
         if (g1 in pads and model.geom_bodyid[g2] == target) or (g2 in pads and model.geom_bodyid[g1] == target):
             return True
     return False
+
+
+def spaced_spot(rng: np.random.Generator, side: str, x_range, off_centre, placed: list[np.ndarray], spacing: float,
+                what: str) -> np.ndarray:
+    """A spot (x, y) on `side`'s half of the table: x in `x_range`, y at a distance in `off_centre` from the
+    table's centre line; drawn again until it is at least `spacing` from every spot in `placed`."""
+    out = 1 if side == SIDES[0] else -1
+    for _ in range(1000):
+        xy = np.array([rng.uniform(*x_range), CENTRE_Y + out * rng.uniform(*off_centre)])
+        if all(np.linalg.norm(xy - other) > spacing for other in placed):
+            return xy
+    raise RuntimeError(f"no room for {what} (seed draw exhausted)")

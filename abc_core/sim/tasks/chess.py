@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
-from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose, touching_pads
+from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose, spaced_spot, touching_pads
 
 SQUARE = 0.034  #: side of a square (m)
 BOARD_CENTRE = (0.46, CENTRE_Y)
@@ -101,13 +101,7 @@ class Chess(SimTask):
     def place(self, station: Station, rng: np.random.Generator) -> None:
         placed: list[np.ndarray] = []
         for i in range(self.pieces):
-            outward = 1 if self.arm(i) == SIDES[0] else -1
-            for _ in range(1000):
-                xy = np.array([rng.uniform(*SPAWN_X), BOARD_CENTRE[1] + outward * rng.uniform(*SPAWN_Y)])
-                if all(np.linalg.norm(xy - other) > SPACING for other in placed):
-                    break
-            else:
-                raise RuntimeError(f"no room for piece {i} (seed draw exhausted)")
+            xy = spaced_spot(rng, self.arm(i), SPAWN_X, SPAWN_Y, placed, SPACING, f"piece {i}")
             placed.append(xy)
             yaw = rng.uniform(-np.pi, np.pi)
             set_free_pose(station, f"piece{i}", [*xy, TABLE_TOP + 0.0005], [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])

@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 
 from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
-from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose, touching_pads
+from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose, spaced_spot, touching_pads
 
 BLOCK = 0.03  #: side of a letter block (m)
 SLOT = 0.05  #: distance between slot centres along the mat
@@ -121,13 +121,7 @@ class Spell(SimTask):
     def place(self, station: Station, rng: np.random.Generator) -> None:
         placed: list[np.ndarray] = []
         for i in range(len(self.letters)):
-            outward = 1 if self.arm(i) == SIDES[0] else -1
-            for _ in range(1000):
-                xy = np.array([rng.uniform(*SPAWN_X), CENTRE_Y + outward * rng.uniform(*SPAWN_Y)])
-                if all(np.linalg.norm(xy - other) > SPACING for other in placed):
-                    break
-            else:
-                raise RuntimeError(f"no room for block {i} (seed draw exhausted)")
+            xy = spaced_spot(rng, self.arm(i), SPAWN_X, SPAWN_Y, placed, SPACING, f"block {i}")
             placed.append(xy)
             yaw = rng.uniform(-SPAWN_YAW, SPAWN_YAW)
             set_free_pose(station, f"block{i}", [*xy, TABLE_TOP + BLOCK / 2 + 0.0005],

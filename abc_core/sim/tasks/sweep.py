@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
-from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose
+from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose, spaced_spot
 
 SCRAP_HALF = (0.016, 0.012, 0.003)  #: half extents of a scrap (m): folded paper, 6 mm thick
 AREA_CENTRE = (0.55, CENTRE_Y)
@@ -52,13 +52,7 @@ class Sweep(SimTask):
     def place(self, station: Station, rng: np.random.Generator) -> None:
         placed: list[np.ndarray] = []
         for i in range(self.scraps):
-            out = 1 if self.arm(i) == SIDES[0] else -1
-            for _ in range(1000):
-                xy = np.array([rng.uniform(*SPAWN_X), CENTRE_Y + out * rng.uniform(*SPAWN_Y)])
-                if all(np.linalg.norm(xy - other) > SPACING for other in placed):
-                    break
-            else:
-                raise RuntimeError(f"no room for scrap {i} (seed draw exhausted)")
+            xy = spaced_spot(rng, self.arm(i), SPAWN_X, SPAWN_Y, placed, SPACING, f"scrap {i}")
             placed.append(xy)
             yaw = rng.uniform(-np.pi, np.pi)
             set_free_pose(station, f"scrap{i}", [*xy, TABLE_TOP + SCRAP_HALF[2] + 0.0005],
