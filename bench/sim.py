@@ -35,7 +35,9 @@ from abc_core.sim.station import HOME
 from bench.machine import machine_load
 
 VARIANTS = {"bottles": [{"bottles": 1}, {"bottles": 6}], "mugs": [{}], "dishrack": [{}], "chess": [{}, {"pieces": 8}],
-            "spell": [{}, {"word": "robot"}], "sweep": [{}, {"scraps": 8}]}
+            "spell": [{}, {"word": "robot"}], "sweep": [{}, {"scraps": 8}],
+            "markers_drawer": [{}, {"drawer": "middle"}, {"drawer": "bottom"}, {"markers": 4}],
+            "hang_mug": [{}, {"mugs": 2}]}
 
 
 def variant_name(task: str, options: dict) -> str:

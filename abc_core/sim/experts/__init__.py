@@ -5,13 +5,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 
-from abc_core.sim.experts import bottles, chess, dishrack, handover, mugs, spell, sweep
+from abc_core.sim.experts import bottles, chess, dishrack, handover, hang_mug, markers_drawer, mugs, spell, sweep
 from abc_core.sim.experts.base import STYLES, Driver, Step, Style, style
 
 EXPERTS: dict[str, Callable[..., Iterator[Step]]] = {
     "bottles": bottles.demonstrate, "mugs": mugs.demonstrate, "dishrack": dishrack.demonstrate,
     "chess": chess.demonstrate, "spell": spell.demonstrate, "handover": handover.demonstrate,
-    "sweep": sweep.demonstrate}
+    "sweep": sweep.demonstrate, "markers_drawer": markers_drawer.demonstrate,
+    "hang_mug": hang_mug.demonstrate}
 
 
 def expert_for(task: str) -> Callable[..., Iterator[Step]]:

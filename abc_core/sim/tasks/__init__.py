@@ -8,14 +8,17 @@ from abc_core.sim.tasks.bottles import Bottles
 from abc_core.sim.tasks.chess import Chess
 from abc_core.sim.tasks.dishrack import Dishrack
 from abc_core.sim.tasks.handover import Handover
+from abc_core.sim.tasks.hang_mug import HangMug
+from abc_core.sim.tasks.markers_drawer import MarkersDrawer
 from abc_core.sim.tasks.mugs import Mugs
 from abc_core.sim.tasks.spell import Spell
 from abc_core.sim.tasks.sweep import Sweep
 
 TASKS: dict[str, type[SimTask]] = {"bottles": Bottles, "mugs": Mugs, "dishrack": Dishrack, "chess": Chess,
-                                   "spell": Spell, "handover": Handover, "sweep": Sweep}
+                                   "spell": Spell, "handover": Handover, "sweep": Sweep,
+                                   "markers_drawer": MarkersDrawer, "hang_mug": HangMug}
 #: ABC-Sim's other tasks, to be registered as they are built.
-PLANNED = ("hang_mug", "markers_drawer", "pour_beads")
+PLANNED = ("pour_beads",)
 
 
 def make_task(name: str, **options) -> SimTask:

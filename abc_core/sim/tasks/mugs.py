@@ -15,6 +15,7 @@ WALL, BASE = 0.005, 0.006  # thickness of the cup's wall and of its bottom
 WALL_SEGMENTS = 16
 HANDLE_REACH = 0.022  # how far the handle stands out of the wall
 HANDLE_SPAN = (0.25, 0.75)  # the handle's ends, as fractions of the height from the bottom
+HANDLE_THICK = 0.004  # half the thickness of the handle's struts and grip
 # one mug per arm, clear of the table's middle and within a comfortable reach of that arm's base
 SPAWN_X = (0.26, 0.38)
 SPAWN_Y = ((CENTRE_Y + 0.20, CENTRE_Y + 0.34), (CENTRE_Y - 0.34, CENTRE_Y - 0.20))
@@ -22,6 +23,32 @@ LIFTED = 0.03  # the lowest point of a grasped mug above the table (m)
 FLIPPED_DEG, UPRIGHT_DEG = 30.0, 15.0
 RESTING = 0.005  # the lowest point of a placed mug at most this far above the table (m)
 AT_REST = (0.02, 0.3)  # linear (m/s) and angular (rad/s) speed of a mug that has come to rest
+
+
+def add_mug(spec: mujoco.MjSpec, name: str, rgba, handle_reach: float = HANDLE_REACH) -> None:
+    """A mug with a free joint: a bottom, a ring of wall segments and a handle of two struts and an upright grip
+    (all collidable: a peg through the handle holds it). Body frame: origin at the centre of the bottom, z along the
+    axis towards the opening, the handle on +x."""
+    box, cylinder = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER
+    # condim 6: torsional and rolling friction keep a mug from spinning or rolling away after a nudge
+    surface = dict(friction=[1.0, 0.02, 0.002], condim=6)
+    body = spec.worldbody.add_body(name=name, pos=[0, 0, 1])
+    body.add_freejoint(name=name)
+    body.add_geom(name=f"{name}_bottom", type=cylinder, size=[MUG_RADIUS - 0.001, BASE / 2, 0],
+                  pos=[0, 0, BASE / 2], mass=0.05, rgba=rgba, **surface)
+    middle = MUG_RADIUS - WALL / 2
+    half_width = middle * np.tan(np.pi / WALL_SEGMENTS) + 0.0005  # a hair of overlap closes the ring
+    for k in range(WALL_SEGMENTS):
+        angle = 2 * np.pi * k / WALL_SEGMENTS
+        body.add_geom(type=box, size=[WALL / 2, half_width, MUG_HEIGHT / 2], mass=0.008, rgba=rgba,
+                      pos=[middle * np.cos(angle), middle * np.sin(angle), MUG_HEIGHT / 2],
+                      quat=[np.cos(angle / 2), 0, 0, np.sin(angle / 2)], **surface)
+    low, high = (f * MUG_HEIGHT for f in HANDLE_SPAN)
+    for z in (low, high):  # two struts out of the wall and an upright grip between them
+        body.add_geom(type=box, size=[handle_reach / 2, HANDLE_THICK, HANDLE_THICK], mass=0.004, rgba=rgba,
+                      pos=[MUG_RADIUS + handle_reach / 2 - 0.001, 0, z], **surface)
+    body.add_geom(type=box, size=[HANDLE_THICK, HANDLE_THICK, (high - low) / 2 + HANDLE_THICK], mass=0.006,
+                  rgba=rgba, pos=[MUG_RADIUS + handle_reach - HANDLE_THICK, 0, (low + high) / 2], **surface)
 
 
 class Mugs(SimTask):
@@ -43,31 +70,9 @@ class Mugs(SimTask):
         return SIDES[i]
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
-        box, cylinder = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER
         colours = ([0.85, 0.3, 0.25, 1], [0.25, 0.45, 0.8, 1])
-        # condim 6: torsional and rolling friction keep a mug from spinning or rolling away after a nudge
-        surface = dict(friction=[1.0, 0.02, 0.002], condim=6)
         for i in range(self.mugs):
-            # body frame: origin at the centre of the bottom, z along the axis towards the opening, handle on +x
-            body = spec.worldbody.add_body(name=f"mug{i}", pos=[0, 0, 1])
-            body.add_freejoint(name=f"mug{i}")
-            rgba = colours[i % 2]
-            body.add_geom(name=f"mug{i}_bottom", type=cylinder, size=[MUG_RADIUS - 0.001, BASE / 2, 0],
-                          pos=[0, 0, BASE / 2], mass=0.05, rgba=rgba, **surface)
-            middle = MUG_RADIUS - WALL / 2
-            half_width = middle * np.tan(np.pi / WALL_SEGMENTS) + 0.0005  # a hair of overlap closes the ring
-            for k in range(WALL_SEGMENTS):
-                angle = 2 * np.pi * k / WALL_SEGMENTS
-                body.add_geom(type=box, size=[WALL / 2, half_width, MUG_HEIGHT / 2], mass=0.008, rgba=rgba,
-                              pos=[middle * np.cos(angle), middle * np.sin(angle), MUG_HEIGHT / 2],
-                              quat=[np.cos(angle / 2), 0, 0, np.sin(angle / 2)], **surface)
-            low, high = (f * MUG_HEIGHT for f in HANDLE_SPAN)
-            thick = 0.004
-            for z in (low, high):  # two struts out of the wall and an upright grip between them
-                body.add_geom(type=box, size=[HANDLE_REACH / 2, thick, thick], mass=0.004, rgba=rgba,
-                              pos=[MUG_RADIUS + HANDLE_REACH / 2 - 0.001, 0, z], **surface)
-            body.add_geom(type=box, size=[thick, thick, (high - low) / 2 + thick], mass=0.006, rgba=rgba,
-                          pos=[MUG_RADIUS + HANDLE_REACH - thick, 0, (low + high) / 2], **surface)
+            add_mug(spec, f"mug{i}", colours[i % 2])
 
     def place(self, station: Station, rng: np.random.Generator) -> None:
         for i in range(self.mugs):
