@@ -13,7 +13,7 @@ from abc_core.workspace import Workspace
 app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False)
 
 TASK_OPT = typer.Option("bottles", "--task", help="sim task: bottles, mugs, dishrack, chess, spell, handover, sweep,"
-                                                   " markers_drawer or hang_mug")
+                                                   " markers_drawer, hang_mug or pour_beads")
 OPTION_OPT = typer.Option([], "--option", "-o", help="task option KEY=VALUE, e.g. -o bottles=1")
 SIZE_OPT = typer.Option(224, "--image-size", help="square camera images (pixels)")
 PROFILE_OPT = typer.Option("fast", "--profile", help="render profile: fast or quality")

@@ -37,7 +37,7 @@ from bench.machine import machine_load
 VARIANTS = {"bottles": [{"bottles": 1}, {"bottles": 6}], "mugs": [{}], "dishrack": [{}], "chess": [{}, {"pieces": 8}],
             "spell": [{}, {"word": "robot"}], "sweep": [{}, {"scraps": 8}],
             "markers_drawer": [{}, {"drawer": "middle"}, {"drawer": "bottom"}, {"markers": 4}],
-            "hang_mug": [{}, {"mugs": 2}]}
+            "hang_mug": [{}, {"mugs": 2}], "pour_beads": [{}]}
 
 
 def variant_name(task: str, options: dict) -> str:

@@ -66,3 +66,19 @@ def demonstrate_on(task, station, seed: int, style_name: str):
         steps += 1
     settle(task, station, 0.5, driver.command)
     return labels, steps, driver
+
+
+def demos_through_prepare_data(workspace, out, task: str, options: dict | None = None):
+    """Record expert demonstrations of `task` on seeds 0 and 1 (the careful and the fast operator) and run
+    prepare-data over them. Returns the catalog's (episode_id, operator_id, status) rows, its subtask labels and the
+    catalog."""
+    from abc_core.sim.demos import generate
+    from abc_core.sim.tasks import TASKS
+    from catalog import Catalog
+    from flows.prepare_data import prepare_data
+
+    generate(task, 2, out, operators=2, workers=2, progress=False, image_size=48, task_options=options or {})
+    prepare_data([str(out)], "recorder", f"sim-{task}", category=TASKS[task].category)
+    catalog = Catalog(workspace.catalog_path)
+    _, rows = catalog.query("SELECT episode_id, operator_id, status FROM episodes ORDER BY episode_id")
+    return rows, {r[0] for r in catalog.query("SELECT label FROM subtasks")[1]}, catalog

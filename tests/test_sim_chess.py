@@ -3,15 +3,13 @@ let go of), its demonstrator in every style, and its demonstrations through the 
 
 import numpy as np
 import pytest
-from conftest import demonstrate_on, settle
+from conftest import demonstrate_on, demos_through_prepare_data, settle
 
-from abc_core.sim.demos import generate
 from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y
 from abc_core.sim.tasks import make_task
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.chess import BOARD_TOP, SQUARE, Chess, square_centre
-from catalog import Catalog
 
 
 @pytest.fixture(scope="module")
@@ -91,14 +89,8 @@ def test_the_expert_sets_up_the_pieces(chess, name):
 
 
 def test_chess_demos_go_through_prepare_data(workspace, tmp_path, prefect_harness):
-    from flows.prepare_data import prepare_data
-
-    out = tmp_path / "sim"
-    generate("chess", 2, out, operators=2, workers=2, progress=False, image_size=48, task_options={"pieces": 1})
-    prepare_data([str(out)], "recorder", "sim-chess", category=Chess.category)
-    catalog = Catalog(workspace.catalog_path)
-    _, rows = catalog.query("SELECT episode_id, operator_id, status, task FROM episodes ORDER BY episode_id")
-    assert rows == [("chess-pieces1-seed00000", "op-careful", "indexed", "chess"),
-                    ("chess-pieces1-seed00001", "op-fast", "indexed", "chess")]
-    labels = {r[0] for r in catalog.query("SELECT label FROM subtasks")[1]}
+    rows, labels, catalog = demos_through_prepare_data(workspace, tmp_path / "sim", "chess", {"pieces": 1})
+    assert rows == [("chess-pieces1-seed00000", "op-careful", "indexed"),
+                    ("chess-pieces1-seed00001", "op-fast", "indexed")]
+    assert catalog.query("SELECT DISTINCT task FROM episodes")[1] == [("chess",)]
     assert {"reach piece", "grasp", "lift", "move piece over place", "place", "release"} <= labels

@@ -131,6 +131,6 @@ def test_cli_sim_refuses_bad_options_before_any_work(workspace, tmp_path):
     out = tmp_path / "demos"
     result = runner.invoke(app, ["sim", "demo-data", "--task", "bottles", "-o", "bottles=9", "--out", str(out)])
     assert result.exit_code == 2 and "bottles 9: expected 1 to 6" in result.output
-    result = runner.invoke(app, ["sim", "render", "--task", "sweep"])
-    assert result.exit_code == 2 and "planned" in result.output
+    result = runner.invoke(app, ["sim", "render", "--task", "juggle"])
+    assert result.exit_code == 2 and "unknown sim task 'juggle'" in result.output
     assert not out.exists()

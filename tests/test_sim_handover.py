@@ -4,15 +4,13 @@ from either side, and its demonstrations through the data pipeline."""
 
 import numpy as np
 import pytest
-from conftest import settle
+from conftest import demos_through_prepare_data, settle
 
-from abc_core.sim.demos import generate
 from abc_core.sim.experts.base import HOME, Driver, style
 from abc_core.sim.experts.handover import demonstrate
 from abc_core.sim.station import CENTRE_Y
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.handover import RADIUS, Handover
-from catalog import Catalog
 
 
 @pytest.fixture(scope="module")
@@ -117,13 +115,6 @@ def test_the_expert_hands_the_baton_over_and_puts_it_in_the_zone(handover, name,
 
 
 def test_handover_demos_go_through_prepare_data(workspace, tmp_path, prefect_harness):
-    from flows.prepare_data import prepare_data
-
-    out = tmp_path / "sim"
-    generate("handover", 2, out, operators=2, workers=2, progress=False, image_size=48)
-    prepare_data([str(out)], "recorder", "sim-handover", category=Handover.category)
-    catalog = Catalog(workspace.catalog_path)
-    _, rows = catalog.query("SELECT episode_id, operator_id, status FROM episodes ORDER BY episode_id")
+    rows, labels, _ = demos_through_prepare_data(workspace, tmp_path / "sim", "handover")
     assert rows == [("handover-seed00000", "op-careful", "indexed"), ("handover-seed00001", "op-fast", "indexed")]
-    labels = {r[0] for r in catalog.query("SELECT label FROM subtasks")[1]}
     assert {"reach baton", "move to handover", "take over", "hand over", "place", "release"} <= labels

@@ -5,14 +5,12 @@ style, and its demonstrations through the data pipeline."""
 import mujoco
 import numpy as np
 import pytest
-from conftest import demonstrate_on, settle
+from conftest import demonstrate_on, demos_through_prepare_data, settle
 
-from abc_core.sim.demos import generate
 from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.hang_mug import HANDLE_YAW, HANG_S, HangMug, peg_direction, peg_root
-from catalog import Catalog
 
 
 @pytest.fixture(scope="module")
@@ -106,13 +104,6 @@ def test_both_arms_hang_a_mug_each():
 
 
 def test_hang_mug_demos_go_through_prepare_data(workspace, tmp_path, prefect_harness):
-    from flows.prepare_data import prepare_data
-
-    out = tmp_path / "sim"
-    generate("hang_mug", 2, out, operators=2, workers=2, progress=False, image_size=48)
-    prepare_data([str(out)], "recorder", "sim-hang-mug", category=HangMug.category)
-    catalog = Catalog(workspace.catalog_path)
-    _, rows = catalog.query("SELECT episode_id, operator_id, status FROM episodes ORDER BY episode_id")
+    rows, labels, _ = demos_through_prepare_data(workspace, tmp_path / "sim", "hang_mug")
     assert rows == [("hang_mug-seed00000", "op-careful", "indexed"), ("hang_mug-seed00001", "op-fast", "indexed")]
-    labels = {r[0] for r in catalog.query("SELECT label FROM subtasks")[1]}
     assert {"reach mug", "thread handle", "hang"} <= labels

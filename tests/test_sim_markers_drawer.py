@@ -5,14 +5,12 @@ drawer variant, and its demonstrations through the data pipeline."""
 import mujoco
 import numpy as np
 import pytest
-from conftest import demonstrate_on, settle
+from conftest import demonstrate_on, demos_through_prepare_data, settle
 
-from abc_core.sim.demos import generate
 from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.markers_drawer import CHEST_HALF, DRAWERS, FRONT_X, MARKER_HALF, TRAVEL, MarkersDrawer
-from catalog import Catalog
 
 
 @pytest.fixture(scope="module")
@@ -126,15 +124,8 @@ def test_the_expert_works_the_lower_drawers(which):
 
 
 def test_markers_drawer_demos_go_through_prepare_data(workspace, tmp_path, prefect_harness):
-    from flows.prepare_data import prepare_data
-
-    out = tmp_path / "sim"
-    generate("markers_drawer", 2, out, operators=2, workers=2, progress=False, image_size=48,
-             task_options={"drawer": "bottom", "markers": 1})
-    prepare_data([str(out)], "recorder", "sim-markers", category=MarkersDrawer.category)
-    catalog = Catalog(workspace.catalog_path)
-    _, rows = catalog.query("SELECT episode_id, operator_id, status FROM episodes ORDER BY episode_id")
+    options = {"drawer": "bottom", "markers": 1}
+    rows, labels, _ = demos_through_prepare_data(workspace, tmp_path / "sim", "markers_drawer", options)
     assert rows == [("markers_drawer-drawerbottom-markers1-seed00000", "op-careful", "indexed"),
                     ("markers_drawer-drawerbottom-markers1-seed00001", "op-fast", "indexed")]
-    labels = {r[0] for r in catalog.query("SELECT label FROM subtasks")[1]}
     assert {"pull drawer open", "reach marker", "push drawer shut"} <= labels

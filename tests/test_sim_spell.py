@@ -4,15 +4,13 @@ and for other words, and its demonstrations through the data pipeline."""
 
 import numpy as np
 import pytest
-from conftest import demonstrate_on, settle
+from conftest import demonstrate_on, demos_through_prepare_data, settle
 
-from abc_core.sim.demos import generate
 from abc_core.sim.env import make_env
 from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y, TABLE_TOP
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.spell import BLOCK, SLOT, Spell, glyph, rectangles
-from catalog import Catalog
 
 
 @pytest.fixture(scope="module")
@@ -123,16 +121,9 @@ def test_the_expert_spells_another_word_through_the_env():
 
 
 def test_spell_demos_go_through_prepare_data(workspace, tmp_path, prefect_harness):
-    from flows.prepare_data import prepare_data
-
-    out = tmp_path / "sim"
-    generate("spell", 2, out, operators=2, workers=2, progress=False, image_size=48, task_options={"word": "ab"})
-    prepare_data([str(out)], "recorder", "sim-spell", category=Spell.category)
-    catalog = Catalog(workspace.catalog_path)
-    _, rows = catalog.query("SELECT episode_id, operator_id, status FROM episodes ORDER BY episode_id")
+    rows, labels, catalog = demos_through_prepare_data(workspace, tmp_path / "sim", "spell", {"word": "ab"})
     assert rows == [("spell-wordab-seed00000", "op-careful", "indexed"),
                     ("spell-wordab-seed00001", "op-fast", "indexed")]
-    labels = {r[0] for r in catalog.query("SELECT label FROM subtasks")[1]}
     assert {"reach block", "grasp", "lift", "move block over place", "place", "release"} <= labels
     _, prompts = catalog.query("SELECT DISTINCT prompt FROM episodes")
     assert prompts == [('spell "ab" with the letter blocks',)]

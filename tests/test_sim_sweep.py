@@ -4,14 +4,12 @@ the data pipeline."""
 
 import numpy as np
 import pytest
-from conftest import demonstrate_on, settle
+from conftest import demonstrate_on, demos_through_prepare_data, settle
 
-from abc_core.sim.demos import generate
 from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.sweep import AREA_CENTRE, AREA_HALF, SCRAP_HALF, Sweep
-from catalog import Catalog
 
 
 @pytest.fixture(scope="module")
@@ -73,14 +71,7 @@ def test_the_expert_sweeps_every_scrap_into_the_area(sweep, name):
 
 
 def test_sweep_demos_go_through_prepare_data(workspace, tmp_path, prefect_harness):
-    from flows.prepare_data import prepare_data
-
-    out = tmp_path / "sim"
-    generate("sweep", 2, out, operators=2, workers=2, progress=False, image_size=48, task_options={"scraps": 2})
-    prepare_data([str(out)], "recorder", "sim-sweep", category=Sweep.category)
-    catalog = Catalog(workspace.catalog_path)
-    _, rows = catalog.query("SELECT episode_id, operator_id, status FROM episodes ORDER BY episode_id")
+    rows, labels, _ = demos_through_prepare_data(workspace, tmp_path / "sim", "sweep", {"scraps": 2})
     assert rows == [("sweep-scraps2-seed00000", "op-careful", "indexed"),
                     ("sweep-scraps2-seed00001", "op-fast", "indexed")]
-    labels = {r[0] for r in catalog.query("SELECT label FROM subtasks")[1]}
     assert {"reach scrap", "lower", "sweep", "retreat"} <= labels

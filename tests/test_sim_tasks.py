@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from abc_core.sim.station import CENTRE_Y
-from abc_core.sim.tasks import PLANNED, make_task
+from abc_core.sim.tasks import TASKS, make_task
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.bottles import BIN_CENTRE
 
@@ -55,9 +55,10 @@ def test_one_bottle_variant_and_registry():
     set_free_pose(station, "bottle0", [BIN_CENTRE[0], BIN_CENTRE[1], 0.2])
     settle(station, 1.5)
     assert task.rubric(station).strict_success
-    assert "sweep" in PLANNED
-    with pytest.raises(ValueError, match="planned"):
-        make_task("sweep")
+    assert set(TASKS) == {"bottles", "mugs", "dishrack", "chess", "spell", "handover", "sweep", "markers_drawer",
+                          "hang_mug", "pour_beads"}  # ABC-Sim's ten
+    with pytest.raises(ValueError, match="unknown sim task 'juggle'; available: bottles"):
+        make_task("juggle")
 
 
 def test_with_one_bottle_the_seed_decides_which_arm_it_is_for():

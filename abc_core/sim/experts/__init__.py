@@ -5,14 +5,25 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 
-from abc_core.sim.experts import bottles, chess, dishrack, handover, hang_mug, markers_drawer, mugs, spell, sweep
+from abc_core.sim.experts import (
+    bottles,
+    chess,
+    dishrack,
+    handover,
+    hang_mug,
+    markers_drawer,
+    mugs,
+    pour_beads,
+    spell,
+    sweep,
+)
 from abc_core.sim.experts.base import STYLES, Driver, Step, Style, style
 
 EXPERTS: dict[str, Callable[..., Iterator[Step]]] = {
     "bottles": bottles.demonstrate, "mugs": mugs.demonstrate, "dishrack": dishrack.demonstrate,
     "chess": chess.demonstrate, "spell": spell.demonstrate, "handover": handover.demonstrate,
     "sweep": sweep.demonstrate, "markers_drawer": markers_drawer.demonstrate,
-    "hang_mug": hang_mug.demonstrate}
+    "hang_mug": hang_mug.demonstrate, "pour_beads": pour_beads.demonstrate}
 
 
 def expert_for(task: str) -> Callable[..., Iterator[Step]]:

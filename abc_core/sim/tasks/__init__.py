@@ -11,22 +11,20 @@ from abc_core.sim.tasks.handover import Handover
 from abc_core.sim.tasks.hang_mug import HangMug
 from abc_core.sim.tasks.markers_drawer import MarkersDrawer
 from abc_core.sim.tasks.mugs import Mugs
+from abc_core.sim.tasks.pour_beads import PourBeads
 from abc_core.sim.tasks.spell import Spell
 from abc_core.sim.tasks.sweep import Sweep
 
 TASKS: dict[str, type[SimTask]] = {"bottles": Bottles, "mugs": Mugs, "dishrack": Dishrack, "chess": Chess,
                                    "spell": Spell, "handover": Handover, "sweep": Sweep,
-                                   "markers_drawer": MarkersDrawer, "hang_mug": HangMug}
-#: ABC-Sim's other tasks, to be registered as they are built.
-PLANNED = ("pour_beads",)
+                                   "markers_drawer": MarkersDrawer, "hang_mug": HangMug,
+                                   "pour_beads": PourBeads}
 
 
 def make_task(name: str, **options) -> SimTask:
     if name not in TASKS:
-        known = ", ".join(TASKS)
-        planned = f"; planned: {', '.join(PLANNED)}" if name in PLANNED else ""
-        raise ValueError(f"unknown sim task {name!r}; available: {known}{planned}")
+        raise ValueError(f"unknown sim task {name!r}; available: {', '.join(TASKS)}")
     return TASKS[name](**options)
 
 
-__all__ = ["TASKS", "PLANNED", "Rubric", "SimTask", "make_task"]
+__all__ = ["TASKS", "Rubric", "SimTask", "make_task"]
