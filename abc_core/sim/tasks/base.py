@@ -75,6 +75,31 @@ def set_free_pose(station: Station, joint: str, pos, quat=(1, 0, 0, 0)) -> None:
     station.data.qvel[vadr: vadr + 6] = 0
 
 
+AT_REST = (0.02, 0.3)  #: linear (m/s) and angular (rad/s) speed under which a free body has come to rest
+
+
+def at_rest(station: Station, joint: str, limits: tuple[float, float] = AT_REST) -> bool:
+    """Whether the body on free joint `joint` moves slower than `limits` (linear, angular)."""
+    v = station.model.joint(joint).dofadr[0]
+    speed = station.data.qvel[v: v + 6]  # a free joint's linear then angular velocity
+    return bool(np.linalg.norm(speed[:3]) < limits[0] and np.linalg.norm(speed[3:]) < limits[1])
+
+
+def ring(body: mujoco.MjsBody, radius: float, height: float, wall: float, z0: float, rgba, mass: float = 0.0,
+         segments: int = 16, **surface) -> None:
+    """A vertical wall of `segments` boxes round the body's z axis, `radius` outside, from z0 up `height`; `mass`
+    (if any) shared among them."""
+    middle = radius - wall / 2
+    half_width = middle * np.tan(np.pi / segments) + 0.0005  # a hair of overlap closes the ring
+    for k in range(segments):
+        a = 2 * np.pi * k / segments
+        geom = body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[wall / 2, half_width, height / 2], rgba=rgba,
+                             pos=[middle * np.cos(a), middle * np.sin(a), z0 + height / 2],
+                             quat=[np.cos(a / 2), 0, 0, np.sin(a / 2)], **surface)
+        if mass:
+            geom.mass = mass / segments
+
+
 def touching_pads(station: Station, body: str, sides=SIDES) -> bool:
     """Whether any grip pad of `sides` is in contact with `body`."""
     model, data = station.model, station.data

@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
-from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose, spaced_spot, touching_pads
+from abc_core.sim.tasks.base import Rubric, SimTask, at_rest, set_free_pose, spaced_spot, touching_pads
 
 SQUARE = 0.034  #: side of a square (m)
 BOARD_CENTRE = (0.46, CENTRE_Y)
@@ -28,7 +28,6 @@ SPAWN_X = (0.24, 0.46)
 SPAWN_Y = (0.19, 0.34)  # distance from the board's centre line
 SPACING = 0.05  # least distance between two pieces' centres at the start
 UPRIGHT_DEG, RESTING = 15.0, 0.004
-AT_REST = (0.02, 0.3)
 
 
 def square_centre(file: str, rank: int = 1) -> np.ndarray:
@@ -118,12 +117,9 @@ class Chess(SimTask):
     def on_home_square(self, station: Station, i: int) -> bool:
         """Upright, its centre inside a home square of its kind, resting on the board, at rest, let go of."""
         base, axis = self.piece(station, i)
-        v = station.model.joint(f"piece{i}").dofadr[0]
-        speed = station.data.qvel[v: v + 6]
         return (axis[2] >= np.cos(np.radians(UPRIGHT_DEG)) and abs(base[2] - BOARD_TOP) < RESTING
                 and any(np.all(np.abs(base[:2] - c) < SQUARE / 2) for c in self.home_squares(i))
-                and np.linalg.norm(speed[:3]) < AT_REST[0] and np.linalg.norm(speed[3:]) < AT_REST[1]
-                and not touching_pads(station, f"piece{i}"))
+                and at_rest(station, f"piece{i}") and not touching_pads(station, f"piece{i}"))
 
     def rubric(self, station: Station) -> Rubric:
         return Rubric({f"{self.kind(i)} for {self.files[i]}1 placed": int(self.on_home_square(station, i))

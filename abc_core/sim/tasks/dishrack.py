@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 
 from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
-from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose
+from abc_core.sim.tasks.base import Rubric, SimTask, at_rest, set_free_pose
 
 PLATES = 2
 # A plate (0.15 kg): a thin disc with a raised lip round its edge, standing on a foot so that a finger fits under
@@ -162,9 +162,7 @@ class Dishrack(SimTask):
         in_slot = any(abs(y - ry - sy) < SLOT_HALF_WIDTH for sy in SLOTS_Y)
         along = abs(normal[0]) < np.sin(np.radians(ALONG_SLOT_DEG))
         upright = abs(normal[2]) < np.sin(np.radians(LEAN_LIMIT_DEG)) and along
-        velocity = station.data.qvel[station.model.joint(f"plate{i}").dofadr[0]:][:6]
-        still = np.linalg.norm(velocity[:3]) < AT_REST[0] and np.linalg.norm(velocity[3:]) < AT_REST[1]
-        return in_slot and upright and still
+        return in_slot and upright and at_rest(station, f"plate{i}", AT_REST)
 
     def picked_up(self, station: Station, i: int) -> bool:
         """Held by the pads clear of the table, its centre at least LIFTED above where it rests flat."""

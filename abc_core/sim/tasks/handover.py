@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
-from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose, touching_pads
+from abc_core.sim.tasks.base import Rubric, SimTask, at_rest, set_free_pose, touching_pads
 
 RADIUS, HALF_LENGTH = 0.018, 0.14  #: the baton's radius and the half length of its straight part (m): long
 # enough for two hands side by side
@@ -18,7 +18,6 @@ ZONE_HALF = 0.07  #: half the side of the square target zone
 SPAWN_X, SPAWN_Y = (0.26, 0.40), (0.18, 0.30)
 ZONE_X, ZONE_Y = (0.30, 0.38), (0.18, 0.24)
 LIFTED = 0.03  #: how far (m) above the table the baton's lowest point must be to count as held up
-AT_REST = (0.02, 0.3)
 
 
 class Handover(SimTask):
@@ -88,11 +87,9 @@ class Handover(SimTask):
 
     def in_zone(self, station: Station) -> bool:
         centre, _ = self.baton(station)
-        v = station.model.joint("baton").dofadr[0]
-        speed = station.data.qvel[v: v + 6]
         return (bool(np.all(np.abs(centre[:2] - self.zone_centre(station)) < ZONE_HALF))
                 and self.lowest_point(station) < 0.005 and not touching_pads(station, "baton")
-                and np.linalg.norm(speed[:3]) < AT_REST[0] and np.linalg.norm(speed[3:]) < AT_REST[1])
+                and at_rest(station, "baton"))
 
     def observe(self, station: Station) -> None:
         self._picked = self._picked or self.held_by(station, self.first)

@@ -11,7 +11,7 @@ import numpy as np
 
 from abc_core import layout
 from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
-from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose, touching_pads
+from abc_core.sim.tasks.base import Rubric, SimTask, at_rest, set_free_pose, touching_pads
 from abc_core.sim.tasks.mugs import HANDLE_SPAN, HANDLE_THICK, MUG_HEIGHT, MUG_RADIUS, add_mug
 
 HANDLE_REACH = 0.036  #: a big-handled mug: the loop is 28 mm wide inside
@@ -22,7 +22,6 @@ PEG_RADIUS, PEG_LENGTH = 0.005, 0.15
 PEG_TILT = np.radians(15)  #: the pegs rise this much towards their tips, so a mug's handle slides to the post
 LIFTED = 0.03  # the mug's bottom above the table when it counts as grasped (m)
 HANG_S = 2.0  #: how long a mug must hang still
-AT_REST = (0.02, 0.3)  # linear (m/s) and angular (rad/s) speed of a mug that has come to rest
 # mugs stand on their arm's side, in front of the rack, handles turned away from the robot within 45°
 SPAWN_X = (0.28, 0.36)
 SPAWN_Y = (0.12, 0.2)  # distance from the table's centre line
@@ -113,10 +112,7 @@ class HangMug(SimTask):
 
     def hanging(self, station: Station, i: int) -> bool:
         """On the rack alone: the handle over a peg, the mug clear of the table and of every pad, at rest."""
-        v = station.model.joint(f"mug{i}").dofadr[0]
-        speed = station.data.qvel[v: v + 6]
-        at_rest = np.linalg.norm(speed[:3]) < AT_REST[0] and np.linalg.norm(speed[3:]) < AT_REST[1]
-        return (at_rest and self.on_peg(station, i) and not touching_pads(station, f"mug{i}")
+        return (at_rest(station, f"mug{i}") and self.on_peg(station, i) and not touching_pads(station, f"mug{i}")
                 and not self.touching_table(station, i))
 
     def touching_table(self, station: Station, i: int) -> bool:

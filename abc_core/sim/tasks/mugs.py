@@ -8,11 +8,10 @@ import mujoco
 import numpy as np
 
 from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
-from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose, touching_pads
+from abc_core.sim.tasks.base import Rubric, SimTask, at_rest, ring, set_free_pose, touching_pads
 
 MUG_RADIUS, MUG_HEIGHT = 0.035, 0.09  # outside of the cup; the open gripper's pads are 94 mm apart
 WALL, BASE = 0.005, 0.006  # thickness of the cup's wall and of its bottom
-WALL_SEGMENTS = 16
 HANDLE_REACH = 0.022  # how far the handle stands out of the wall
 HANDLE_SPAN = (0.25, 0.75)  # the handle's ends, as fractions of the height from the bottom
 HANDLE_THICK = 0.004  # half the thickness of the handle's struts and grip
@@ -22,7 +21,6 @@ SPAWN_Y = ((CENTRE_Y + 0.20, CENTRE_Y + 0.34), (CENTRE_Y - 0.34, CENTRE_Y - 0.20
 LIFTED = 0.03  # the lowest point of a grasped mug above the table (m)
 FLIPPED_DEG, UPRIGHT_DEG = 30.0, 15.0
 RESTING = 0.005  # the lowest point of a placed mug at most this far above the table (m)
-AT_REST = (0.02, 0.3)  # linear (m/s) and angular (rad/s) speed of a mug that has come to rest
 
 
 def add_mug(spec: mujoco.MjSpec, name: str, rgba, handle_reach: float = HANDLE_REACH) -> None:
@@ -36,13 +34,7 @@ def add_mug(spec: mujoco.MjSpec, name: str, rgba, handle_reach: float = HANDLE_R
     body.add_freejoint(name=name)
     body.add_geom(name=f"{name}_bottom", type=cylinder, size=[MUG_RADIUS - 0.001, BASE / 2, 0],
                   pos=[0, 0, BASE / 2], mass=0.05, rgba=rgba, **surface)
-    middle = MUG_RADIUS - WALL / 2
-    half_width = middle * np.tan(np.pi / WALL_SEGMENTS) + 0.0005  # a hair of overlap closes the ring
-    for k in range(WALL_SEGMENTS):
-        angle = 2 * np.pi * k / WALL_SEGMENTS
-        body.add_geom(type=box, size=[WALL / 2, half_width, MUG_HEIGHT / 2], mass=0.008, rgba=rgba,
-                      pos=[middle * np.cos(angle), middle * np.sin(angle), MUG_HEIGHT / 2],
-                      quat=[np.cos(angle / 2), 0, 0, np.sin(angle / 2)], **surface)
+    ring(body, MUG_RADIUS, MUG_HEIGHT, WALL, 0.0, rgba, mass=16 * 0.008, **surface)  # 8 g a segment
     low, high = (f * MUG_HEIGHT for f in HANDLE_SPAN)
     for z in (low, high):  # two struts out of the wall and an upright grip between them
         body.add_geom(type=box, size=[handle_reach / 2, HANDLE_THICK, HANDLE_THICK], mass=0.004, rgba=rgba,
@@ -101,10 +93,7 @@ class Mugs(SimTask):
         return self.axis(station, i)[2] >= np.cos(np.radians(within_deg))
 
     def placed_upright(self, station: Station, i: int) -> bool:
-        v = station.model.joint(f"mug{i}").dofadr[0]
-        speed = station.data.qvel[v: v + 6]  # a free joint's linear then angular velocity
-        at_rest = np.linalg.norm(speed[:3]) < AT_REST[0] and np.linalg.norm(speed[3:]) < AT_REST[1]
-        return (self.upright(station, i) and self.lowest_point(station, i) < RESTING and at_rest
+        return (self.upright(station, i) and self.lowest_point(station, i) < RESTING and at_rest(station, f"mug{i}")
                 and not self.touching_pads(station, i))
 
     def observe(self, station: Station) -> None:

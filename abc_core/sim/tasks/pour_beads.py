@@ -9,34 +9,18 @@ import mujoco
 import numpy as np
 
 from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
-from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose, touching_pads
+from abc_core.sim.tasks.base import Rubric, SimTask, at_rest, ring, set_free_pose, touching_pads
 
 BEADS = 12
 BEAD_RADIUS = 0.008
 CUP_RADIUS, CUP_HEIGHT, CUP_WALL = 0.03, 0.075, 0.004  # outside radius; the open pads are 94 mm apart
 BOWL_RADIUS, BOWL_HEIGHT, BOWL_WALL = 0.075, 0.035, 0.005
-SEGMENTS = 16
 BOWL_X = (0.40, 0.46)
 BOWL_Y = 0.03  # the bowl's largest distance from the table's centre line
 CUP_X = (0.28, 0.36)
 CUP_Y = (0.18, 0.26)  # the cup's distance from the table's centre line
 LIFTED = 0.03
 UPRIGHT_DEG, RESTING = 15.0, 0.005
-AT_REST = (0.02, 0.3)
-
-
-def ring(body: mujoco.MjsBody, radius: float, height: float, wall: float, z0: float, rgba, mass: float = 0.0,
-         **surface) -> None:
-    """A vertical wall of box segments round the body's z axis, from z0 up `height`."""
-    middle = radius - wall / 2
-    half_width = middle * np.tan(np.pi / SEGMENTS) + 0.0005  # a hair of overlap closes the ring
-    for k in range(SEGMENTS):
-        a = 2 * np.pi * k / SEGMENTS
-        geom = body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[wall / 2, half_width, height / 2], rgba=rgba,
-                             pos=[middle * np.cos(a), middle * np.sin(a), z0 + height / 2],
-                             quat=[np.cos(a / 2), 0, 0, np.sin(a / 2)], **surface)
-        if mass:
-            geom.mass = mass / SEGMENTS
 
 
 class PourBeads(SimTask):
@@ -141,12 +125,9 @@ class PourBeads(SimTask):
 
     def set_down(self, station: Station) -> bool:
         _, axis = self.cup(station)
-        v = station.model.joint("cup").dofadr[0]
-        speed = station.data.qvel[v: v + 6]
         beside_bowl = np.linalg.norm(self.cup(station)[0][:2] - self.bowl_centre(station)[:2]) > BOWL_RADIUS
         return (axis[2] >= np.cos(np.radians(UPRIGHT_DEG)) and self.lowest_point(station) < RESTING and beside_bowl
-                and not touching_pads(station, "cup")
-                and np.linalg.norm(speed[:3]) < AT_REST[0] and np.linalg.norm(speed[3:]) < AT_REST[1])
+                and not touching_pads(station, "cup") and at_rest(station, "cup"))
 
     def observe(self, station: Station) -> None:
         if not self._grasped:

@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 
 from abc_core.sim.station import CENTRE_Y, SIDES, TABLE_TOP, Station
-from abc_core.sim.tasks.base import Rubric, SimTask, set_free_pose, spaced_spot, touching_pads
+from abc_core.sim.tasks.base import Rubric, SimTask, at_rest, set_free_pose, spaced_spot, touching_pads
 
 BLOCK = 0.03  #: side of a letter block (m)
 SLOT = 0.05  #: distance between slot centres along the mat
@@ -28,7 +28,6 @@ SPACING = 0.075  # blocks start far enough apart for a hand to come down between
 ALIGNED_DEG = 12.0  # the largest turn from square of a block in an aligned word
 ROW_SPREAD = 0.4 * BLOCK  # an aligned word's blocks are in a row: their centres this close across the mat
 UPRIGHT_DEG, RESTING = 10.0, 0.004
-AT_REST = (0.02, 0.3)
 COLOURS = ([0.95, 0.75, 0.3, 1], [0.5, 0.75, 0.95, 1], [0.6, 0.85, 0.5, 1], [0.95, 0.6, 0.6, 1], [0.8, 0.7, 0.95, 1],
            [0.95, 0.9, 0.55, 1], [0.6, 0.9, 0.85, 1])
 
@@ -139,11 +138,8 @@ class Spell(SimTask):
 
     def resting(self, station: Station, i: int) -> bool:
         centre, frame = self.block(station, i)
-        v = station.model.joint(f"block{i}").dofadr[0]
-        speed = station.data.qvel[v: v + 6]
         return (frame[2, 2] >= np.cos(np.radians(UPRIGHT_DEG)) and abs(centre[2] - BLOCK / 2 - TABLE_TOP) < RESTING
-                and np.linalg.norm(speed[:3]) < AT_REST[0] and np.linalg.norm(speed[3:]) < AT_REST[1]
-                and not touching_pads(station, f"block{i}"))
+                and at_rest(station, f"block{i}") and not touching_pads(station, f"block{i}"))
 
     def in_slot(self, station: Station, i: int, k: int) -> bool:
         """Block i lies face up in slot k, let go of, its centre within the slot's square."""
