@@ -5,6 +5,7 @@ from __future__ import annotations
 import atexit
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -12,6 +13,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.request
 from pathlib import Path
 
 import boto3
@@ -279,7 +281,12 @@ class SeaweedS3:
                 )
             try:
                 probe.list_buckets()
-                return
+                # S3 answers from the filer before the volume server has reported to the master; until then every
+                # read of an object stored before a restart fails with InternalError.
+                missing = self._volumes_on_disk() - self._volumes_registered()
+                if not missing:
+                    return
+                last = RuntimeError(f"volumes {sorted(missing)} not yet registered with the master")
             except Exception as exc:  # any failure just means "not ready yet"
                 last = exc
             time.sleep(0.1)
@@ -287,6 +294,29 @@ class SeaweedS3:
             f"S3 at {self.endpoint_url} not ready after {self.startup_timeout:.0f}s (last error: {last!r}); "
             f"log ({self.log_path}) tail:\n{self.log_tail()}"
         )
+
+    def _volumes_on_disk(self) -> set[int]:
+        """Ids of the volumes in the data dir (`<collection>_<id>.dat` or `<id>.dat`)."""
+        found = (re.search(r"(?:^|_)(\d+)$", path.stem) for path in self.data_dir.glob("*.dat"))
+        return {int(m.group(1)) for m in found if m}
+
+    def _volumes_registered(self) -> set[int]:
+        """Ids of the volumes the master's topology lists; empty set until a volume server has joined."""
+        url = f"http://127.0.0.1:{self.ports['master']}/dir/status"
+        with urllib.request.urlopen(url, timeout=2) as reply:
+            topology = json.load(reply)["Topology"]
+        if not topology.get("DataCenters"):
+            raise RuntimeError("no volume server has joined the master yet")
+        ids: set[int] = set()
+        for dc in topology["DataCenters"]:
+            for rack in dc["Racks"] or []:
+                for node in rack["DataNodes"] or []:
+                    # A human-readable list: " 1 3-5 8", runs of consecutive ids written as ranges.
+                    for token in re.split(r"[\s,]+", node.get("VolumeIds", "").strip()):
+                        first, _, last = token.partition("-")
+                        if first.isdigit():
+                            ids.update(range(int(first), int(last or first) + 1))
+        return ids
 
     def _terminate(self, graceful: bool = True) -> None:
         proc = self.proc
