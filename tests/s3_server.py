@@ -336,3 +336,8 @@ class SeaweedS3:
                 pass
         proc.wait()
         self.proc = None
+        # weed puts each component's local gRPC socket at /tmp/seaweedfs-<component>-grpc-<port>.sock, whatever
+        # TMPDIR says, and leaves it behind; a restart makes them anew.
+        for port in self.ports.values():
+            for sock in Path("/tmp").glob(f"seaweedfs-*-grpc-{port}.sock"):
+                sock.unlink(missing_ok=True)

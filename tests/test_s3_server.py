@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import time
+from pathlib import Path
 
 import boto3
 import pytest
@@ -108,6 +109,8 @@ def test_after_stop_requests_fail_fast(s3):
     s3.stop()
     assert not s3.running
     assert root is not None and not root.exists()
+    left = [p for port in s3.ports.values() for p in Path("/tmp").glob(f"seaweedfs-*-grpc-{port}.sock")]
+    assert not left, f"sockets left behind: {left}"
     t0 = time.monotonic()
     with pytest.raises(EndpointConnectionError):
         fast.head_object(Bucket=BUCKET, Key="blob.bin")
