@@ -5,12 +5,14 @@ BIN := $(VENV)/bin
 .PHONY: demo test lock bench bench-learning bench-dagger system
 
 # Exactly the versions the suite was tested with: requirements.lock pins every package with its hashes (torch as
-# the CPU 2.13.0 wheel on this disk), and the project goes in on top of it with the locked setuptools, adding
-# nothing. A changed lock or pyproject.toml builds the venv anew, so nothing stale stays in it.
+# the CPU 2.13.0 wheel on this disk), requirements-nodeps.lock the few whose metadata conflicts with it (installed
+# without their dependencies), and the project goes in on top with the locked setuptools, adding nothing. A changed lock or pyproject.toml builds the venv anew, so nothing stale stays in it.
 LOCK := requirements.lock
-$(BIN)/.installed: pyproject.toml $(LOCK)
+NODEPS := requirements-nodeps.lock
+$(BIN)/.installed: pyproject.toml $(LOCK) $(NODEPS)
 	python3 -m venv --clear $(VENV)
 	$(BIN)/pip install -q --require-hashes -r $(LOCK)
+	$(BIN)/pip install -q --no-deps --require-hashes -r $(NODEPS)
 	$(BIN)/pip install -q --no-deps --no-build-isolation -e .
 	touch $@
 

@@ -18,6 +18,8 @@ from abc_cli.evaluation import report as report_app
 from abc_cli.evaluation import sim_eval as sim_eval_command
 from abc_cli.export import app as export_app
 from abc_cli.output import EXIT_NOTHING_DONE, EXIT_SOME_FAILED, console, fail, print_rows, print_table
+from abc_cli.robot import app as robot_app
+from abc_cli.robot import serve_policy as serve_policy_command
 from abc_cli.settings import config_options
 from abc_cli.sim import app as sim_app
 from abc_core.train.config import DaggerConfig, FinetuneConfig, TrainConfig
@@ -39,6 +41,8 @@ app.add_typer(real_eval_app, name="real-eval")
 app.add_typer(report_app, name="report")
 app.command("sim-eval")(sim_eval_command)
 app.command("view")(view_command)
+app.add_typer(robot_app, name="robot")
+app.command("serve-policy")(serve_policy_command)
 
 
 @app.callback()

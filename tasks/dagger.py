@@ -18,10 +18,10 @@ from abc_core.dagger.sim import TeleopTrigger, dagger_rollout
 from abc_core.data.dataset import EpisodeRef
 from abc_core.episode import episode_folder
 from abc_core.eval.runner import ChunkingPolicy
-from abc_core.eval.sim import parse_task
 from abc_core.formats.source import source_path
 from abc_core.sim import DAGGER_BLOCK, DAGGER_SEED
 from abc_core.sim.env import make_env
+from abc_core.sim.tasks import parse_task
 from abc_core.train.checkpoint import load_checkpoint
 from abc_core.train.job import TrainJob
 from abc_core.workspace import Workspace

@@ -11,7 +11,8 @@ from prefect.artifacts import create_table_artifact
 from prefect.cache_policies import NONE
 
 from abc_core import layout
-from abc_core.eval.sim import checkpoint_policy, parse_task, rubric_template, run_trial
+from abc_core.eval.sim import checkpoint_policy, rubric_template, run_trial
+from abc_core.sim.tasks import parse_task
 from abc_core.video.storage import write_bytes
 from abc_core.workspace import Workspace
 from catalog import Catalog

@@ -7,9 +7,9 @@ from pathlib import Path
 from prefect import get_run_logger, task
 from prefect.cache_policies import NONE
 
-from abc_core.eval.sim import parse_task
 from abc_core.sim import DEMO_SEED
 from abc_core.sim.demos import generate
+from abc_core.sim.tasks import parse_task
 
 
 @task(name="sim-demonstrations", cache_policy=NONE)

@@ -82,3 +82,27 @@ def demos_through_prepare_data(workspace, out, task: str, options: dict | None =
     catalog = Catalog(workspace.catalog_path)
     _, rows = catalog.query("SELECT episode_id, operator_id, status FROM episodes ORDER BY episode_id")
     return rows, {r[0] for r in catalog.query("SELECT label FROM subtasks")[1]}, catalog
+
+
+def tiny_checkpoint(root: Path, mean, std) -> Path:
+    """An untrained tiny checkpoint at `root/tiny` whose zero-initialised gates are perturbed (its actions depend on
+    its inputs), with `mean` and `std` (14 each) as both the state's and the actions' statistics."""
+    import json
+
+    import numpy as np
+    import torch
+
+    from abc_core.data.norm import NormStats, Stats
+    from abc_core.models.policy import ABCPolicy, preset
+    from abc_core.train.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    policy = ABCPolicy(preset("tiny", aux_state_weight=0.0))
+    with torch.no_grad():
+        for param in policy.parameters():
+            param.add_(torch.randn_like(param) * 0.05)
+    mean, std = np.asarray(mean, float), np.asarray(std, float)
+    stats = Stats(mean, std, mean - 2 * std, mean + 2 * std)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "norm_stats.json").write_text(json.dumps(NormStats(stats, stats).to_json()))
+    return save_checkpoint(root / "tiny", policy, {"run_id": "test", "step": 0}, root / "norm_stats.json", None)

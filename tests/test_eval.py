@@ -9,9 +9,10 @@ import pytest
 import torch
 
 from abc_core.eval.runner import ChunkingPolicy
-from abc_core.eval.sim import ExpertPolicy, IdlePolicy, SimRobot, parse_task, rubric_template, run_trial
+from abc_core.eval.sim import ExpertPolicy, IdlePolicy, SimRobot, rubric_template, run_trial
 from abc_core.sim.demos import run_expert
 from abc_core.sim.env import make_env
+from abc_core.sim.tasks import parse_task
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.bottles import BIN_CENTRE
 from abc_core.video.decode import count_video_frames

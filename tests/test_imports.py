@@ -1,5 +1,5 @@
 """The import direction the README's layout section shows: inside `abc_core`, a stage imports only from the
-stages before it (codec → formats → sim → training cache → data → models → train → eval → dagger → report);
+stages before it (codec → formats → sim → training cache → data → models → train → eval → dagger → robot → report);
 `abc_core` and `catalog` import no Prefect, `tasks` or `flows`; `tasks` import no `flows`."""
 
 import ast
@@ -19,7 +19,8 @@ STAGES = [
     ("abc_core.train", 7),
     ("abc_core.eval", 8),
     ("abc_core.dagger", 9),
-    ("abc_core.report", 10),
+    ("abc_core.robot", 10),  # the station's nodes, the policy server, deployment
+    ("abc_core.report", 11),
 ]
 
 

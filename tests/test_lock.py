@@ -1,6 +1,6 @@
-"""The environment is the locked one: every package of requirements.lock installed at its locked version and
-nothing else beside the project, and the lock still fits pyproject.toml's ranges (a range changed without
-`make lock` is caught here, not on the next fresh machine)."""
+"""The environment is the locked one: every package of requirements.lock and requirements-nodeps.lock installed at
+its locked version and nothing else beside the project, and the lock still fits pyproject.toml's ranges (a range
+changed without `make lock` is caught here, not on the next fresh machine)."""
 
 import re
 import tomllib
@@ -15,11 +15,12 @@ PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==(\S+)")
 NOT_LOCKED = {"abc-pipeline", "pip"}  # the project itself (editable, on top) and the venv's own installer
 
 
-def locked() -> dict[str, str]:
+def locked(files: tuple[str, ...] = ("requirements.lock", "requirements-nodeps.lock")) -> dict[str, str]:
     pins = {}
-    for line in (ROOT / "requirements.lock").read_text().splitlines():
-        if m := PIN.match(line):
-            pins[canonicalize_name(m[1])] = m[2]
+    for name in files:
+        for line in (ROOT / name).read_text().splitlines():
+            if m := PIN.match(line):
+                pins[canonicalize_name(m[1])] = m[2]
     return pins
 
 
@@ -39,7 +40,7 @@ def test_every_locked_package_is_installed_at_its_locked_version_and_nothing_els
 def test_the_lock_fits_the_ranges_of_pyproject():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     wanted = [Requirement(r) for r in project["dependencies"] + project["optional-dependencies"]["dev"]]
-    pins = locked()
+    pins = locked(("requirements.lock",))
     for req in wanted:
         name = canonicalize_name(req.name)
         assert name in pins, f"requirements.lock has no {name} (pyproject.toml asks for {req}): run `make lock`"

@@ -47,6 +47,26 @@ class Timings:
     render: float = 0.0
 
 
+@torch.no_grad()
+def sample_chunk(policy: ABCPolicy, norm: NormStats, observation: dict, prompt: str, pinned: np.ndarray | None = None,
+                 steps: int = 10, generator: torch.Generator | None = None, device: str = "cpu") -> np.ndarray:
+    """One normalized action chunk (chunk, 14) for an observation ({"images": {role: (H, W, 3) uint8}, "state":
+    (14,)}): the cameras encoded once, then `steps` Euler steps with `pinned` (d, 14), normalized actions already
+    being executed, held as the chunk's first d (inference-time RTC)."""
+    size = policy.config.vision.image_size
+    views = []
+    for role in layout.CAMERA_ROLES:
+        image = observation["images"][role]
+        if image.shape[0] != size or image.shape[1] != size:
+            image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+        views.append(image.transpose(2, 0, 1))
+    images = torch.from_numpy(np.stack(views)[None]).to(device)
+    state = torch.from_numpy(norm.state.normalize(observation["state"]).astype(np.float32))[None].to(device)
+    cond = policy.encode(images, state, [prompt])
+    prefix = torch.from_numpy(np.asarray(pinned, np.float32)[None]).to(device) if pinned is not None else None
+    return policy.sample(cond, prefix, steps=steps, generator=generator)[0].cpu().numpy()
+
+
 @dataclass
 class ChunkingPolicy:
     """A trained ABC-DiT behind `act(observation) -> action14`."""
@@ -76,24 +96,11 @@ class ChunkingPolicy:
         self._generator = torch.Generator().manual_seed(self.seed)
         self.chunks = 0
 
-    def _images(self, observation: dict) -> torch.Tensor:
-        size = self.policy.config.vision.image_size
-        views = []
-        for role in layout.CAMERA_ROLES:
-            image = observation["images"][role]
-            if image.shape[0] != size or image.shape[1] != size:
-                image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
-            views.append(image.transpose(2, 0, 1))
-        return torch.from_numpy(np.stack(views)[None]).to(self.device)
-
-    @torch.no_grad()
     def _replan(self, observation: dict) -> None:
-        state = torch.from_numpy(self.norm.state.normalize(observation["state"]).astype(np.float32))[None]
-        prompt = compose_prompt(self.prompt, self.operator, self.subtask)
-        cond = self.policy.encode(self._images(observation), state.to(self.device), [prompt])
         pinned = list(self._queue)[: self.prefix]
-        prefix = torch.from_numpy(np.stack(pinned)[None]).float().to(self.device) if pinned else None
-        chunk = self.policy.sample(cond, prefix, steps=self.steps, generator=self._generator)[0].cpu().numpy()
+        prompt = compose_prompt(self.prompt, self.operator, self.subtask)
+        chunk = sample_chunk(self.policy, self.norm, observation, prompt, np.stack(pinned) if pinned else None,
+                             self.steps, self._generator, self.device)
         self._queue = deque([*pinned, *chunk[len(pinned): len(pinned) + self.horizon]])
         self.chunks += 1
 

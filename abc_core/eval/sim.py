@@ -15,7 +15,7 @@ from abc_core.data.labels import check_labels
 from abc_core.eval.runner import ChunkingPolicy, Policy, Timings, run_episode
 from abc_core.sim.env import RolloutVideo, SimEnv, StepInfo, make_env
 from abc_core.sim.experts import Driver, expert_for, style
-from abc_core.sim.tasks import make_task
+from abc_core.sim.tasks import make_task, parse_task
 
 
 class LazyViews(Mapping):
@@ -127,18 +127,6 @@ class TrialResult:
     max_progress: float = 0.0  #: the best progress of any step (ABC's "max progress"), where `progress` is the last
     timings: Timings = field(default_factory=Timings)
     video: str | None = None
-
-
-def parse_task(spec: str) -> tuple[str, dict]:
-    """"bottles" or "bottles:bottles=1,other=x" -> (name, options): how evaluations name task variants."""
-    name, _, rest = spec.partition(":")
-    options = {}
-    for pair in filter(None, rest.split(",")):
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise ValueError(f"task {spec!r}: expected name:key=value,...")
-        options[key] = int(value) if value.lstrip("-").isdigit() else value
-    return name, options
 
 
 def run_trial(task: str, seed: int, make_policy: Callable[[SimEnv], Policy], *, video: Path | None = None,

@@ -9,6 +9,8 @@ One folder per episode, plain files any tool can open:
         top.mp4 left.mp4 right.mp4   one H.264 frame per step, 30 fps, in step order
         interventions.npy   optional bool (T,): True where a teleoperator was in control (DAgger)
         environment_state.npy  optional float64 (T, E): privileged world state, in simulation the objects' poses
+        step_times.npy      optional float64 (T,): when each step's command was sent, in seconds from the first
+                            (a deployment's real clock; the fixed 30 Hz clock is the data's time base regardless)
 """
 
 from __future__ import annotations
@@ -157,12 +159,13 @@ class EpisodeRecorder:
         self.actions: list[np.ndarray] = []
         self.interventions: list[bool] = []
         self.environment: list[np.ndarray] = []
+        self.times: list[float] = []
 
     def __len__(self) -> int:
         return len(self.states)
 
     def add(self, frames: Frames, state: np.ndarray, action: np.ndarray, intervention: bool = False,
-            environment_state: np.ndarray | None = None) -> None:
+            environment_state: np.ndarray | None = None, time_s: float | None = None) -> None:
         for role, writer in self._writers.items():
             writer.write(frames[role])
             self._sizes.setdefault(role, [frames[role].shape[1], frames[role].shape[0]])
@@ -171,6 +174,8 @@ class EpisodeRecorder:
         self.interventions.append(bool(intervention))
         if environment_state is not None:
             self.environment.append(np.asarray(environment_state, dtype=np.float64))
+        if time_s is not None:
+            self.times.append(float(time_s))
 
     def finish(self, *, prompt: str | None = None, operator_id: str | None = None,
                collected_at: datetime | None = None, subtasks: Iterable[Subtask] = (), t0_ns: int = 0,
@@ -187,6 +192,11 @@ class EpisodeRecorder:
                 raise ValueError(f"{episode_name(self.episode_id)}: environment state at {len(self.environment)} "
                                  f"of {len(self)} steps, expected every step or none")
             np.save(self.tmp / "environment_state.npy", np.stack(self.environment))
+        if self.times:
+            if len(self.times) != len(self):
+                raise ValueError(f"{episode_name(self.episode_id)}: step times at {len(self.times)} of {len(self)} "
+                                 f"steps, expected every step or none")
+            np.save(self.tmp / "step_times.npy", np.array(self.times))
         meta = {
             "format": FORMAT, "version": VERSION, "episode_id": self.episode_id, "task": self.task,
             "prompt": prompt or self.task, "operator_id": operator_id,

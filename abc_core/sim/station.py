@@ -39,6 +39,18 @@ def model_path() -> Path:
     return Path(str(files("i2rt") / MODEL))
 
 
+@lru_cache(maxsize=1)
+def joint_limits() -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of the 14-D action: each arm joint's range in I2RT's station model (the real arms' limits),
+    grippers [0, 1]."""
+    model = mujoco.MjSpec.from_file(str(model_path())).compile()
+    lower, upper = np.zeros(layout.DIM), np.ones(layout.DIM)
+    for side, arm in zip(SIDES, (layout.LEFT_ARM, layout.RIGHT_ARM), strict=True):
+        ranges = np.array([model.joint(f"{side}_joint{i + 1}").range for i in range(layout.ARM_JOINTS)])
+        lower[arm], upper[arm] = ranges[:, 0], ranges[:, 1]
+    return lower, upper
+
+
 @dataclass(frozen=True)
 class StationConfig:
     image_size: int = layout.IMAGE_SIZE  #: square camera images
@@ -219,13 +231,18 @@ class Station:
         s = self.data.site(site)
         return s.xpos.copy(), s.xmat.reshape(3, 3).copy()
 
-    def render(self) -> dict[str, np.ndarray]:
+    def show(self, qpos: np.ndarray) -> None:
+        """Pose the whole scene at `qpos` (another station's, for rendering it): positions only, no physics step."""
+        self.data.qpos[:] = qpos
+        mujoco.mj_forward(self.model, self.data)
+
+    def render(self, roles: tuple[str, ...] = tuple(CAMERAS)) -> dict[str, np.ndarray]:
         """One (S, S, 3) uint8 image per camera role."""
         if self._renderer is None:
             size = self.config.image_size
             self._renderer = mujoco.Renderer(self.model, size, size)
         out = {}
-        for role in CAMERAS:
+        for role in roles:
             self._renderer.update_scene(self.data, camera=role, scene_option=self._scene_option)
             out[role] = self._renderer.render().copy()
         return out

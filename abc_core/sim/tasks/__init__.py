@@ -27,4 +27,16 @@ def make_task(name: str, **options) -> SimTask:
     return TASKS[name](**options)
 
 
-__all__ = ["TASKS", "Rubric", "SimTask", "make_task"]
+def parse_task(spec: str) -> tuple[str, dict]:
+    """"bottles" or "bottles:bottles=1,other=x" -> (name, options): how evaluations name task variants."""
+    name, _, rest = spec.partition(":")
+    options = {}
+    for pair in filter(None, rest.split(",")):
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise ValueError(f"task {spec!r}: expected name:key=value,...")
+        options[key] = int(value) if value.lstrip("-").isdigit() else value
+    return name, options
+
+
+__all__ = ["TASKS", "Rubric", "SimTask", "make_task", "parse_task"]

@@ -1,0 +1,140 @@
+"""`abc serve-policy` and `abc robot ...`: a checkpoint behind the openpi policy protocol, and running policies on
+a station."""
+
+from __future__ import annotations
+
+import logging
+import os
+from datetime import datetime
+from pathlib import Path
+
+import typer
+
+from abc_cli.output import console, fail
+from abc_core.workspace import Workspace
+
+app = typer.Typer(help="Run policies on a station (simulated or a YAM bimanual station).", no_args_is_help=True,
+                  add_completion=False)
+
+
+def checkpoint_folder(checkpoint: str) -> Path:
+    """A checkpoint folder given as a path, or a catalog id (e.g. run/step_0002000)."""
+    path = Path(checkpoint)
+    if (path / "config.json").is_file():
+        return path
+    from catalog import Catalog
+
+    try:
+        row = Catalog(Workspace.from_env().create().catalog_path).checkpoint(checkpoint)
+    except KeyError as e:
+        fail(f"{checkpoint}: neither a checkpoint folder nor a checkpoint id in the catalog ({e.args[0]})")
+    if not row["path"] or not (Path(row["path"]) / "config.json").is_file():
+        fail(f"checkpoint {checkpoint}: its files are gone (pruned or moved: {row['path']})")
+    return Path(row["path"])
+
+
+def serve_policy(checkpoint: str = typer.Argument(..., help="a checkpoint id of the catalog, or its folder"),
+                 port: int = typer.Option(8000, "--port"),
+                 host: str = typer.Option("127.0.0.1", "--host", help="0.0.0.0 to serve other machines"),
+                 api_key: str | None = typer.Option(None, "--api-key", envvar="ABC_POLICY_API_KEY",
+                                                    help="required of every client as 'Authorization: Api-Key K'"),
+                 prompt: str | None = typer.Option(None, "--prompt", help="for observations that carry none"),
+                 device: str = typer.Option("cpu", "--device", help="cpu, cuda, cuda:1 (bf16 on a GPU with it)"),
+                 compile_: bool = typer.Option(False, "--compile", help="torch.compile the action head (fullgraph)"),
+                 steps: int = typer.Option(10, "--steps", help="Euler steps per chunk"),
+                 threads: int | None = typer.Option(None, "--threads", help="torch threads (default: the cores "
+                                                    "this process may run on)")) -> None:
+    """Serve a checkpoint over openpi's websocket protocol (msgpack-numpy; metadata on connect, /healthz)."""
+    import torch
+
+    from abc_core.robot.policy_server import PolicyServer, ServedPolicy
+
+    requests = logging.getLogger("abc.policy_server")  # every request with its latency: to stderr and abc.log
+    requests.setLevel(logging.INFO)
+    stderr = logging.StreamHandler()
+    stderr.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    requests.addHandler(stderr)
+    torch.set_num_threads(threads or len(os.sched_getaffinity(0)))
+    folder = checkpoint_folder(checkpoint)
+    served = ServedPolicy(folder, prompt=prompt, steps=steps, device=device, compile=compile_)
+    server = PolicyServer(served, host, port, api_key)
+    console.print(f"serving {folder} at {server.url} (health: http://{host}:{server.port}/healthz"
+                  f"{', api key required' if api_key else ''}); Ctrl-C stops it")
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+
+
+@app.command("run")
+def run(station: str = typer.Option("sim", "--station", help="sim (the simulated station); the YAM station's nodes "
+                                    "come with the robot extra"),
+        policy: str | None = typer.Option(None, "--policy", help="ws://HOST:PORT of a policy server"),
+        checkpoint: str | None = typer.Option(None, "--checkpoint", help="or a checkpoint (id or folder) run here"),
+        api_key: str | None = typer.Option(None, "--api-key", envvar="ABC_POLICY_API_KEY"),
+        task: str = typer.Option("bottles:bottles=1", "--task", help='the sim task, e.g. "bottles:bottles=1"'),
+        seed: int = typer.Option(20000, "--seed", help="first seed of the sim scenes"),
+        episodes: int = typer.Option(1, "--episodes", "-n"),
+        seconds: float | None = typer.Option(None, "--seconds", help="cap on an episode (default: the task's limit)"),
+        out: Path | None = typer.Option(None, "--out", help="where episodes are recorded (default: the workspace's "
+                                        "data/robot)"),
+        dataset: str | None = typer.Option(None, "--dataset", help="ingest the episodes into this dataset after"),
+        image_size: int = typer.Option(224, "--image-size"),
+        horizon: int = typer.Option(8, "--horizon", help="new actions executed from each chunk"),
+        deadline: float = typer.Option(1.0, "--deadline", help="seconds without an action before the policy counts "
+                                       "as lost (the arms hold, then go home)")) -> None:
+    """Deploy a policy on a station: asynchronous chunks at 30 Hz through the safety layer, every episode recorded.
+    Ctrl-C is the e-stop (the arms hold); a second Ctrl-C quits."""
+    import signal
+
+    from abc_core.robot.deploy import DeployConfig
+    from abc_core.robot.run import local_policy, remote_policy, run_sim_station
+
+    if (policy is None) == (checkpoint is None):
+        fail("give one of --policy ws://HOST:PORT or --checkpoint ID")
+    if station != "sim":
+        fail(f"station {station!r}: only 'sim' runs here (the YAM station needs its device nodes)")
+    from abc_core.sim.tasks import make_task, parse_task
+
+    out = out or Workspace.from_env().create().data_dir / "robot"
+    name, options = parse_task(task)
+    sim_task = make_task(name, **options)
+    prompt = sim_task.prompt
+    try:
+        infer, meta = (remote_policy(policy, prompt, api_key) if policy else
+                       local_policy(checkpoint_folder(checkpoint), prompt))
+    except Exception as e:
+        fail(str(e))
+    console.print(f"policy: {meta.get('checkpoint', policy)} ({meta.get('preset', '?')}, chunk "
+                  f"{meta.get('action_horizon')})")
+    pressed = []
+
+    def estop(signum, frame):
+        if pressed:
+            raise KeyboardInterrupt
+        pressed.append(True)
+        console.print("e-stop: holding (Ctrl-C again to quit)")
+
+    previous = signal.signal(signal.SIGINT, estop)
+    rows = []
+    try:
+        config = DeployConfig(horizon=horizon, deadline_s=deadline)
+        prefix = f"robot-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+        done = run_sim_station(task, list(range(seed, seed + episodes)), infer, out, prefix, image_size, seconds,
+                               config, estop=lambda: bool(pressed), extra={"policy": policy or str(checkpoint)})
+        for ep in done:
+            s = ep.result
+            lat = sorted(s.latencies) or [0.0]
+            rows.append([ep.folder.name, f"{ep.score}/{ep.max_score}", s.stop_reason, len(s.steps), s.chunks,
+                         f"{1000 * lat[len(lat) // 2]:.0f}", max(s.prefixes, default=0), s.clamped])
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    from abc_cli.output import print_table
+
+    print_table(["episode", "score", "stop", "steps", "chunks", "latency ms (p50)", "prefix", "clamped"],
+                rows, f"{len(rows)} episode(s) on the {station} station, recorded in {out}")
+    if dataset:
+        from flows.prepare_data import prepare_data
+
+        prepare_data([str(ep.folder) for ep in done], "recorder", dataset, category=sim_task.category)
+        console.print(f"ingested into dataset {dataset}")

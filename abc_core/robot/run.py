@@ -1,0 +1,109 @@
+"""One deployed episode on a station, recorded in the recorder format: the policy behind the protocol (a server's
+URL) or loaded here (a checkpoint), the deployment loop and its safety layer, the recording thread."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from abc_core.eval.runner import Robot
+from abc_core.robot.deploy import DeployConfig, Deployment, DeployResult, Infer
+from abc_core.robot.recording import BackgroundRecorder
+from abc_core.robot.safety import SafetyFilter, SafetyLimits
+
+
+def remote_policy(url: str, prompt: str, api_key: str | None = None, timeout: float = 2.0) -> tuple[Infer, dict]:
+    """A policy server as an `Infer`, and its metadata."""
+    from abc_core.robot.client import PolicyClient
+
+    client = PolicyClient(url, api_key, timeout)
+
+    def infer(observation: dict, prefix: np.ndarray | None) -> np.ndarray:
+        message = {**observation, "prompt": prompt}
+        if prefix is not None:
+            message["action_prefix"] = prefix.astype(np.float32)
+            message["prefix_length"] = len(prefix)
+        return client.infer(message)["actions"]
+
+    return infer, client.metadata
+
+
+def local_policy(checkpoint: Path, prompt: str, device: str = "cpu") -> tuple[Infer, dict]:
+    """A checkpoint loaded in this process as an `Infer` (what the server would run), and its metadata."""
+    from abc_core.robot.policy_server import ServedPolicy
+
+    served = ServedPolicy(Path(checkpoint), prompt=prompt, device=device)
+
+    def infer(observation: dict, prefix: np.ndarray | None) -> np.ndarray:
+        message = {**observation} if prefix is None else {**observation, "action_prefix": prefix}
+        return served.infer(message)["actions"].astype(np.float64)
+
+    return infer, served.metadata()
+
+
+@dataclass
+class Episode:
+    folder: Path
+    result: DeployResult
+    score: int | None = None
+    max_score: int | None = None
+    strict_success: bool | None = None
+
+
+def summary(result: DeployResult) -> dict:
+    lat = np.array(result.latencies) * 1000 if result.latencies else np.zeros(1)
+    return {"stop_reason": result.stop_reason, "steps": len(result.steps), "policy_steps": result.policy_steps,
+            "chunks": result.chunks, "latency_ms_p50": float(np.percentile(lat, 50)),
+            "latency_ms_p95": float(np.percentile(lat, 95)), "prefix_max": max(result.prefixes, default=0),
+            "clamped_steps": result.clamped, "missed_ticks": result.missed_ticks}
+
+
+def deploy_episode(robot: Robot, infer: Infer, out: Path, episode_id: str, task: str, prompt: str, max_steps: int,
+                   limits: SafetyLimits | None = None, config: DeployConfig = DeployConfig(), estop=lambda: False,
+                   done=None, operator_id: str | None = None, extra: dict | None = None) -> tuple[Path, DeployResult]:
+    """Run and record one episode; returns its folder and what happened."""
+    recorder = BackgroundRecorder(out, episode_id, task)
+    deployment = Deployment(robot, infer, SafetyFilter(limits or SafetyLimits.yam()), config)
+    try:
+        result = deployment.run(max_steps, estop, done,
+                                lambda s: recorder.add(s.images, s.state, s.command, time_s=s.t))
+    except BaseException:
+        recorder.abort()
+        raise
+    folder = recorder.finish(prompt=prompt, operator_id=operator_id, collected_at=datetime.now(UTC),
+                             extra={"deployment": {**summary(result), **(extra or {})}})
+    return folder, result
+
+
+def run_sim_station(task_spec: str, seeds: list[int], infer: Infer, out: Path, episode_prefix: str,
+                    image_size: int = 224, max_seconds: float | None = None, config: DeployConfig = DeployConfig(),
+                    estop=lambda: False, extra: dict | None = None) -> list[Episode]:
+    """Deployed episodes on the simulated station, its nodes launched over ZMQ on 127.0.0.1: one per seed (the
+    scene reset to it), ended by the task's rubric at strict success or by its time limit; each episode's score
+    is kept with its recording."""
+    from abc_core.robot.nodes import launch
+    from abc_core.robot.sim_nodes import sim_station
+    from abc_core.robot.station import SimStationRobot
+    from abc_core.sim.tasks import make_task, parse_task
+
+    name, options = parse_task(task_spec)
+    task = make_task(name, **options)
+    limit = round(min(task.time_limit_s, max_seconds or float("inf")) * 30)
+    episodes = []
+    with launch(sim_station(task_spec, seeds[0], image_size)) as station:
+        robot = SimStationRobot(station)
+        robot.wait_ready()
+        for seed in seeds:
+            robot.reset(seed)
+            folder, result = deploy_episode(
+                robot, infer, out, f"{episode_prefix}-seed{seed:05d}", name, task.prompt, limit, config=config,
+                estop=estop, done=lambda _: robot.rubric["strict_success"],
+                extra={"station": "sim", "task_spec": task_spec, "seed": seed, **(extra or {})})
+            r = robot.rubric
+            episodes.append(Episode(folder, result, r["score"], r["max_score"], r["strict_success"]))
+            if estop():
+                break
+    return episodes

@@ -1,0 +1,112 @@
+"""The robot side end to end on the simulated station, over real sockets: `abc serve-policy` in its own process,
+`abc robot run` deploying through it at 30 Hz, the episode recorded in the recorder format and ingested into the
+catalog; a server killed mid-episode leaves the arms holding, then home."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import tiny_checkpoint
+
+from abc_core import layout
+from abc_core.formats import recorder
+from abc_core.robot.deploy import DeployConfig
+from abc_core.robot.run import remote_policy, run_sim_station
+from abc_core.robot.safety import SafetyLimits
+from abc_core.sim.station import HOME
+
+ABC = str(Path(sys.executable).parent / "abc")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def checkpoint(tmp_path):
+    """Actions spread a little around the home pose: the arms move, and stay in reach."""
+    return tiny_checkpoint(tmp_path / "ckpt", HOME, np.full(layout.DIM, 0.05))
+
+
+@pytest.fixture
+def policy_server(checkpoint, workspace):
+    port = free_port()
+    proc = subprocess.Popen([ABC, "serve-policy", str(checkpoint), "--port", str(port), "--threads", "1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while True:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1):
+                break
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                raise RuntimeError(f"abc serve-policy did not come up:\n{proc.stdout.read().decode()}") from None
+            time.sleep(0.2)
+    yield proc, f"ws://127.0.0.1:{port}"
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=10)
+
+
+def test_a_sim_station_deploys_a_checkpoint_served_by_abc_serve_policy(policy_server, workspace):
+    from catalog import Catalog
+
+    proc, url = policy_server
+    run = subprocess.run([ABC, "robot", "run", "--policy", url, "--seconds", "2", "--image-size", "64",
+                          "--seed", "20000", "--dataset", "robot-sim"], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "ingested into dataset robot-sim" in run.stdout
+    folders = list((workspace.data_dir / "robot" / "bottles").glob("episode_*"))
+    assert len(folders) == 1
+    episode = recorder.read(recorder.source_uri(folders[0]))
+    assert episode.num_steps == 60 and episode.actions.shape == (60, layout.DIM)
+    times = np.load(folders[0] / "step_times.npy")
+    assert len(times) == 60 and np.median(np.diff(times)) == pytest.approx(1 / 30, abs=0.004)  # paced at 30 Hz
+    deployed = json.loads((folders[0] / "episode.json").read_text())["extra"]["deployment"]
+    assert deployed["station"] == "sim" and deployed["policy"] == url and deployed["stop_reason"] == "time limit"
+    assert deployed["chunks"] >= 2
+    assert np.abs(np.diff(episode.actions, axis=0)).max() > 1e-3  # the policy moved the arms
+    rows = Catalog(workspace.catalog_path).rows("SELECT status, num_steps FROM episodes WHERE dataset = 'robot-sim'")
+    assert rows == [{"status": "indexed", "num_steps": 60}]
+
+
+def test_a_killed_server_makes_the_arms_hold_then_go_home(policy_server, tmp_path):
+    proc, url = policy_server
+    infer, meta = remote_policy(url, "throw the plastic bottles into the bin", timeout=2.0)
+    calls = {"n": 0}
+
+    def then_killed(observation, prefix):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            os.killpg(proc.pid, signal.SIGKILL)  # the server dies mid-episode
+            proc.wait(timeout=10)
+        return infer(observation, prefix)
+
+    config = DeployConfig(horizon=8, hold_s=0.5, home_s=5.0)
+    (episode,) = run_sim_station("bottles:bottles=1", [20001], then_killed, tmp_path / "out", "killed",
+                                 image_size=64, max_seconds=20, config=config)
+    result = episode.result
+    assert result.stop_reason.startswith("policy lost: lost the policy server"), result.stop_reason
+    phases = [s.phase for s in result.steps]
+    first_hold = phases.index("hold")
+    assert phases[first_hold: first_hold + 15] == ["hold"] * 15 and phases[-1] == "home"
+    commands = np.stack([s.command for s in result.steps])
+    limits = SafetyLimits.yam()
+    assert (np.abs(np.diff(commands, axis=0)) <= limits.per_step() + 1e-9).all()  # never a jump
+    arms = [i for i in range(layout.DIM) if i not in layout.GRIPPER_INDICES]
+    np.testing.assert_allclose(commands[-1][arms], HOME[arms], atol=1e-3)
+    assert (episode.folder / "episode.json").is_file()  # the stop is recorded too
+    assert len(np.load(episode.folder / "actions.npy")) == len(result.steps)
