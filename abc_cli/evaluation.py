@@ -78,22 +78,90 @@ def score(trial_id: str, item: list[str] = typer.Option([], "--item", "-i", help
           operator: str | None = typer.Option(None, "--operator"),
           duration: float | None = typer.Option(None, "--duration", help="seconds the trial took")) -> None:
     """Enter a trial's rubric; a bad entry is refused whole, with the reason, and nothing is written."""
-    from catalog import ScoreRejected
+    _enter_score(_catalog(), trial_id, _points(item), operator, duration)
 
+
+def _points(entries: list[str]) -> dict[str, int]:
     points = {}
-    for entry in item:
+    for entry in entries:
         name, sep, value = entry.rpartition("=")
         if not sep or not value.strip().lstrip("-").isdigit():
             fail(f"--item {entry!r}: expected ITEM=POINTS")
         if name.strip() in points:
             fail(f"--item {entry!r}: item {name.strip()!r} is given twice; give each item once")
         points[name.strip()] = int(value)
+    return points
+
+
+def _enter_score(catalog, trial_id: str, points: dict[str, int], operator: str | None, duration: float | None):
+    from catalog import ScoreRejected
+
     try:
-        result = _catalog().score_real_trial(trial_id, points, operator, duration)
+        result = catalog.score_real_trial(trial_id, points, operator, duration)
     except ScoreRejected as e:
         fail(str(e))
     console.print(f"{trial_id}: {result['score']}/{result['max_score']}"
                   f"{' (strict success)' if result['strict_success'] else ''}")
+
+
+@real_eval.command("run")
+def run_next(station: str = typer.Option("sim", "--station", help="sim (the simulated station's nodes)"),
+             policy: str | None = typer.Option(None, "--policy", help="ws://HOST:PORT serving the trial's checkpoint "
+                                               "(default: the checkpoint is loaded here)"),
+             api_key: str | None = typer.Option(None, "--api-key", envvar="ABC_POLICY_API_KEY"),
+             operator: str | None = typer.Option(None, "--operator", help="who ran and scores it"),
+             seed: int | None = typer.Option(None, "--seed", help="sim: the scene (default: 30000 + trial number)"),
+             item: list[str] = typer.Option([], "--item", "-i", help='"ITEM=POINTS" once per item (default: asked '
+                                            "for, one item at a time)"),
+             image_size: int = typer.Option(224, "--image-size")) -> None:
+    """Run the next queued real trial through the deployment loop within its time limit, keep its recording with
+    the trial, then take its rubric score."""
+    import hashlib
+    import json
+
+    from abc_core.robot.run import local_policy, remote_policy, run_sim_station
+    from abc_core.sim.tasks import make_task, parse_task
+
+    if station != "sim":
+        fail(f"station {station!r}: only 'sim' runs here (the YAM station needs its device nodes)")
+    catalog = _catalog()
+    trial = catalog.next_real_trial()
+    if trial is None:
+        console.print("no queued real trials")
+        return
+    trial_id, items = trial["trial_id"], json.loads(trial["config"])["items"]
+    name, options = parse_task(trial["task"])
+    prompt = make_task(name, **options).prompt
+    folder = catalog.checkpoint(trial["checkpoint_id"])["path"]
+    console.print(f"trial {trial_id}: {trial['task']}, time limit {trial['time_limit_s']:.0f} s")
+    try:
+        infer, _ = remote_policy(policy, prompt, api_key) if policy else local_policy(folder, prompt)
+    except Exception as e:
+        fail(f"trial {trial_id}: no policy for checkpoint {trial['checkpoint_id']}: {e}")
+    tag = "trial-" + hashlib.sha1(trial_id.encode()).hexdigest()[:10]
+    (episode,) = run_sim_station(trial["task"], [30000 + trial["seed"] if seed is None else seed], infer,
+                                 Workspace.from_env().data_dir / "real-eval", tag, image_size,
+                                 trial["time_limit_s"], extra={"trial_id": trial_id})
+    catalog.attach_rollout(trial_id, str(episode.folder))
+    result = episode.result
+    console.print(f"rollout: {episode.folder} ({result.stop_reason}, {len(result.steps)} steps)")
+    duration = round(result.duration_s, 2)
+    if item:
+        _enter_score(catalog, trial_id, _points(item), operator, duration)
+        return
+    from catalog import ScoreRejected
+
+    measured = episode.items or {}
+    while True:
+        console.print("rubric (points each; the default is what the simulator scored):")
+        points = {i: typer.prompt(f"  {i} (0..{top})", type=int, default=measured.get(i)) for i, top in items.items()}
+        try:
+            scored = catalog.score_real_trial(trial_id, points, operator, duration)
+            break
+        except ScoreRejected as e:
+            console.print(f"refused: {e}; enter it again")
+    console.print(f"{trial_id}: {scored['score']}/{scored['max_score']}"
+                  f"{' (strict success)' if scored['strict_success'] else ''}")
 
 
 @real_eval.command("list")

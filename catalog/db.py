@@ -550,6 +550,14 @@ class Catalog(Taxonomy, Editing):
                          "ORDER BY queued_at, checkpoint_id, task, seed LIMIT 1")
         return rows[0] if rows else None
 
+    def attach_rollout(self, trial_id: str, folder: str) -> None:
+        """The recorded rollout of a queued real trial (kept whatever its scoring later says)."""
+        with self.writer() as con:
+            found = con.execute("SELECT status FROM trials WHERE trial_id = ? AND mode = 'real'", [trial_id]).fetchone()
+            if found is None:
+                raise KeyError(f"unknown real trial {trial_id!r}")
+            con.execute("UPDATE trials SET rollout = ? WHERE trial_id = ?", [folder, trial_id])
+
     def score_real_trial(self, trial_id: str, points: dict[str, int], operator: str | None = None,
                          duration_s: float | None = None) -> dict:
         """Record an operator's rubric entry; everything is checked before anything is written."""

@@ -110,3 +110,35 @@ def test_a_killed_server_makes_the_arms_hold_then_go_home(policy_server, tmp_pat
     np.testing.assert_allclose(commands[-1][arms], HOME[arms], atol=1e-3)
     assert (episode.folder / "episode.json").is_file()  # the stop is recorded too
     assert len(np.load(episode.folder / "actions.npy")) == len(result.steps)
+
+
+def test_real_eval_run_deploys_the_next_trial_keeps_its_rollout_and_takes_its_score(checkpoint, workspace):
+    from typer.testing import CliRunner
+
+    from abc_cli.main import app
+    from catalog import Catalog
+
+    catalog = Catalog(workspace.catalog_path)
+    catalog.record_checkpoint("run/step_1", "run", 1, "tiny", "adaln", str(checkpoint), None, None, {})
+    cli = CliRunner()
+    assert cli.invoke(app, ["real-eval", "queue", "-c", "run/step_1", "-t", "bottles:bottles=1", "--trials", "2"]
+                      ).exit_code == 0
+    trial = "real/run/step_1/bottles:bottles=1/0"
+    with catalog.writer() as con:  # short trials
+        con.execute("UPDATE trials SET time_limit_s = 3 WHERE mode = 'real'")
+    # the operator's first entry is out of range: refused, and asked again
+    ran = cli.invoke(app, ["real-eval", "run", "--image-size", "64", "--operator", "ana"], input="2\n0\n")
+    assert ran.exit_code == 0, ran.output
+    assert "bottle0 in bin (0..1)" in ran.output and "time limit 3 s" in ran.output
+    assert "refused: " in ran.output and "outside 0..1" in ran.output
+    row = catalog.rows("SELECT status, score, operator, rollout, duration_s FROM trials WHERE trial_id = ?",
+                       [trial])[0]
+    assert row["status"] == "scored" and row["score"] == 0 and row["operator"] == "ana"
+    rollout = Path(row["rollout"])
+    assert (rollout / "episode.json").is_file() and len(np.load(rollout / "actions.npy")) == 90
+    assert json.loads((rollout / "episode.json").read_text())["extra"]["deployment"]["trial_id"] == trial
+    assert row["duration_s"] == 3.0  # ran to the time limit
+    # the next run takes the next trial
+    second = cli.invoke(app, ["real-eval", "run", "--image-size", "64", "--item", "bottle0 in bin=0"])
+    assert second.exit_code == 0, second.output
+    assert catalog.rows("SELECT count(*) AS n FROM trials WHERE status = 'queued'")[0]["n"] == 0

@@ -66,6 +66,11 @@ class DeployResult:
     def policy_steps(self) -> int:
         return sum(s.phase == "policy" for s in self.steps)
 
+    @property
+    def duration_s(self) -> float:
+        """The episode's length until it stopped (the hold and the way home after a stop not counted)."""
+        return sum(s.phase in ("policy", "waiting") for s in self.steps) / layout.FPS
+
 
 class Deployment:
     """Runs `infer` on `robot` through `safety`; one `run` per episode."""

@@ -51,6 +51,7 @@ class Episode:
     score: int | None = None
     max_score: int | None = None
     strict_success: bool | None = None
+    items: dict | None = None  #: the sim rubric's points per item, where a simulator scored it
 
 
 def summary(result: DeployResult) -> dict:
@@ -96,6 +97,7 @@ def run_sim_station(task_spec: str, seeds: list[int], infer: Infer, out: Path, e
     with launch(sim_station(task_spec, seeds[0], image_size)) as station:
         robot = SimStationRobot(station)
         robot.wait_ready()
+        infer(robot.get_observation(), None)  # warm up (first-call allocations, compilation) before any clock runs
         for seed in seeds:
             robot.reset(seed)
             folder, result = deploy_episode(
@@ -103,7 +105,7 @@ def run_sim_station(task_spec: str, seeds: list[int], infer: Infer, out: Path, e
                 estop=estop, done=lambda _: robot.rubric["strict_success"],
                 extra={"station": "sim", "task_spec": task_spec, "seed": seed, **(extra or {})})
             r = robot.rubric
-            episodes.append(Episode(folder, result, r["score"], r["max_score"], r["strict_success"]))
+            episodes.append(Episode(folder, result, r["score"], r["max_score"], r["strict_success"], r["items"]))
             if estop():
                 break
     return episodes

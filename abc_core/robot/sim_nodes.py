@@ -3,7 +3,7 @@ arms (MuJoCo physics of a task's scene in real time at 30 Hz) and one node per r
 copy of the scene, posed from the arms node's published qpos).
 
 Topics: arms/command (14,) in; arms/state (14,), sim/qpos {"seed", "qpos"}, sim/rubric {"seed", "score",
-"max_score", "progress", "strict_success", "time_s"} out; sim/reset {"seed"} in (a new episode);
+"max_score", "progress", "strict_success", "items", "time_s"} out; sim/reset {"seed"} in (a new episode);
 camera/<role> {"image": (S, S, 3) uint8, "seed"} out."""
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ class SimArmsNode(Node):
         r = info.rubric if info is not None else None
         self.publish(RUBRIC, {"seed": self.seed, "score": r.score if r else 0, "max_score": r.max_score if r else 0,
                               "progress": r.progress if r else 0.0, "strict_success": bool(r and r.strict_success),
-                              "time_s": info.time_s if info else 0.0})
+                              "items": dict(r.items) if r else {}, "time_s": info.time_s if info else 0.0})
 
     def tick(self) -> None:
         reset = self.latest.get(RESET)
