@@ -48,6 +48,7 @@ bench: $(BIN)/.installed system
 	$(BIN)/python -m bench.sim
 	$(BIN)/python -m bench.train
 	$(BIN)/python -m bench.eval
+	$(BIN)/python -m bench.robot
 
 # does the policy learn? (about 2 h: demonstrations, a 60 CPU-minute budget beside the privileged ablation on the
 # other core, 240 sim trials); the workspace is kept for bench-dagger

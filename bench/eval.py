@@ -31,13 +31,14 @@ from abc_core.train.checkpoint import save_checkpoint
 from bench.machine import machine_load
 
 
-def tiny_checkpoint(root: Path) -> Path:
+def untrained_checkpoint(root: Path, name: str = "tiny") -> Path:
+    """A checkpoint of the `name` preset as initialised, with unit norm stats (what speed depends on, not skill)."""
     torch.manual_seed(0)
-    policy = ABCPolicy(preset("tiny", aux_state_weight=0.0))  # untrained: no environment state to regress
+    policy = ABCPolicy(preset(name, aux_state_weight=0.0))  # untrained: no environment state to regress
     unit = Stats(np.zeros(layout.DIM), np.ones(layout.DIM), np.zeros(layout.DIM), np.ones(layout.DIM))
     norm = root / "norm_stats.json"
     norm.write_text(json.dumps(NormStats(unit, unit).to_json()))
-    return save_checkpoint(root / "tiny", policy, {"run_id": "bench", "step": 0}, norm, None)
+    return save_checkpoint(root / name, policy, {"run_id": "bench", "step": 0}, norm, None)
 
 
 def trial(job: tuple[str, int, float]) -> dict:
@@ -58,7 +59,7 @@ def main() -> None:
     load_start = machine_load()
     rows, split = [], {}
     with tempfile.TemporaryDirectory() as tmp:
-        checkpoint = str(tiny_checkpoint(Path(tmp)))
+        checkpoint = str(untrained_checkpoint(Path(tmp)))
         for workers in (1, 2):
             jobs = [(checkpoint, seed, args.seconds) for seed in range(args.trials)]
             context = multiprocessing.get_context("forkserver")

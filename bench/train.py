@@ -109,7 +109,13 @@ def threaded_rate(refs, norm, threads: int, busy: bool, steps: int, trunk_dtype:
 
 
 def inference_ms(policy: ABCPolicy, cached: bool, repeats: int = 5) -> float:
-    images = torch.randint(0, 255, (1, 3, 3, 96, 96), dtype=torch.uint8)
+    return 1000 * float(np.median(chunk_seconds(policy, cached, repeats)))
+
+
+def chunk_seconds(policy: ABCPolicy, cached: bool, repeats: int = 5, size: int = 96) -> list[float]:
+    """Seconds per chunk (after one warm-up) from `size` px views, the vision features computed once or at every
+    Euler step."""
+    images = torch.randint(0, 255, (1, 3, 3, size, size), dtype=torch.uint8)
     state, prompt = torch.zeros(1, 14), ["throw the plastic bottles into the bin"]
     generator = torch.Generator().manual_seed(0)
     times = []
@@ -124,7 +130,7 @@ def inference_ms(policy: ABCPolicy, cached: bool, repeats: int = 5) -> float:
                     cond = policy.encode(images, state, prompt)
                     x = x - 0.1 * policy.velocity(x, torch.full((1, policy.config.chunk), 1 - i / 10), cond)
             times.append(time.perf_counter() - t0)
-    return 1000 * float(np.median(times[1:]))
+    return times[1:]
 
 
 def flops(name: str) -> dict[str, float]:

@@ -4,10 +4,13 @@ from abc_core.models.policy import ABCPolicy
 from abc_core.train.checkpoint import load_checkpoint
 from bench import eval as bench_eval
 from bench import privileged
+from bench import robot as bench_robot
 from bench import train as bench_train
 
 
 def test_each_benchmark_builds_its_policies(tmp_path):
     assert ABCPolicy(bench_train.tiny()).config.conditioning == "adaln"  # the tiny recipe, less the state target
     assert privileged.privileged_policy(1).config.state_dim == 14 + privileged.POSE_DIM
-    assert load_checkpoint(bench_eval.tiny_checkpoint(tmp_path)).policy.config.preset == "tiny"
+    assert load_checkpoint(bench_eval.untrained_checkpoint(tmp_path)).policy.config.preset == "tiny"
+    ticks = bench_robot.jitter(60.0, spin=True, busy=False, seconds=0.5)
+    assert 20 <= ticks["ticks"] <= 35 and ticks["p50"] < 5000  # a node ticked at its rate, timed by its messages
