@@ -67,39 +67,50 @@ def serve_policy(checkpoint: str = typer.Argument(..., help="a checkpoint id of 
 
 
 @app.command("run")
-def run(station: str = typer.Option("sim", "--station", help="sim (the simulated station); the YAM station's nodes "
-                                    "come with the robot extra"),
+def run(station: str = typer.Option("sim", "--station", help="sim (the simulated station's nodes), or a station's "
+                                    "YAML (docs/robot/yam_station.yaml; its devices need the robot extra)"),
         policy: str | None = typer.Option(None, "--policy", help="ws://HOST:PORT of a policy server"),
         checkpoint: str | None = typer.Option(None, "--checkpoint", help="or a checkpoint (id or folder) run here"),
         api_key: str | None = typer.Option(None, "--api-key", envvar="ABC_POLICY_API_KEY"),
-        task: str = typer.Option("bottles:bottles=1", "--task", help='the sim task, e.g. "bottles:bottles=1"'),
-        seed: int = typer.Option(20000, "--seed", help="first seed of the sim scenes"),
+        task: str = typer.Option("bottles:bottles=1", "--task", help='the task, e.g. "bottles:bottles=1" (on a real '
+                                 "station: its name, with --prompt)"),
+        prompt: str | None = typer.Option(None, "--prompt", help="the instruction (default: the sim task's)"),
+        seed: int = typer.Option(20000, "--seed", help="sim: the first scene's seed"),
         episodes: int = typer.Option(1, "--episodes", "-n"),
-        seconds: float | None = typer.Option(None, "--seconds", help="cap on an episode (default: the task's limit)"),
+        seconds: float | None = typer.Option(None, "--seconds", help="cap on an episode (default: the sim task's "
+                                             "limit; 60 s on a real station)"),
         out: Path | None = typer.Option(None, "--out", help="where episodes are recorded (default: the workspace's "
                                         "data/robot)"),
         dataset: str | None = typer.Option(None, "--dataset", help="ingest the episodes into this dataset after"),
-        image_size: int = typer.Option(224, "--image-size"),
+        image_size: int = typer.Option(224, "--image-size", help="sim: the cameras' resolution"),
         horizon: int = typer.Option(8, "--horizon", help="new actions executed from each chunk"),
         deadline: float = typer.Option(1.0, "--deadline", help="seconds without an action before the policy counts "
                                        "as lost (the arms hold, then go home)")) -> None:
     """Deploy a policy on a station: asynchronous chunks at 30 Hz through the safety layer, every episode recorded.
-    Ctrl-C is the e-stop (the arms hold); a second Ctrl-C quits."""
+    Ctrl-C is the e-stop (the arms hold), as is the pedal's e-stop button; a second Ctrl-C quits."""
     import signal
 
     from abc_core.robot.deploy import DeployConfig
-    from abc_core.robot.run import local_policy, remote_policy, run_sim_station
+    from abc_core.robot.nodes import StationSpec
+    from abc_core.robot.run import local_policy, remote_policy, run_sim_station, run_station
+    from abc_core.sim.tasks import TASKS, make_task, parse_task
 
     if (policy is None) == (checkpoint is None):
         fail("give one of --policy ws://HOST:PORT or --checkpoint ID")
+    spec = None
     if station != "sim":
-        fail(f"station {station!r}: only 'sim' runs here (the YAM station needs its device nodes)")
-    from abc_core.sim.tasks import make_task, parse_task
-
-    out = out or Workspace.from_env().create().data_dir / "robot"
+        try:
+            spec = StationSpec.from_yaml(Path(station))
+        except (OSError, ValueError) as e:
+            fail(f"--station {station}: {e}")
     name, options = parse_task(task)
-    sim_task = make_task(name, **options)
-    prompt = sim_task.prompt
+    category = TASKS[name](**options).category if name in TASKS else None
+    prompt = prompt or (make_task(name, **options).prompt if name in TASKS else None)
+    if spec is None and name not in TASKS:
+        fail(f"--task {task}: the sim station runs the sim tasks ({', '.join(TASKS)})")
+    if not prompt:
+        fail(f"--task {task}: not a sim task, so --prompt must say what to do")
+    out = out or Workspace.from_env().create().data_dir / "robot"
     try:
         infer, meta = (remote_policy(policy, prompt, api_key) if policy else
                        local_policy(checkpoint_folder(checkpoint), prompt))
@@ -120,21 +131,29 @@ def run(station: str = typer.Option("sim", "--station", help="sim (the simulated
     try:
         config = DeployConfig(horizon=horizon, deadline_s=deadline)
         prefix = f"robot-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
-        done = run_sim_station(task, list(range(seed, seed + episodes)), infer, out, prefix, image_size, seconds,
-                               config, estop=lambda: bool(pressed), extra={"policy": policy or str(checkpoint)})
+        extra = {"policy": policy or str(checkpoint)}
+        if spec is None:
+            done = run_sim_station(task, list(range(seed, seed + episodes)), infer, out, prefix, image_size, seconds,
+                                   config, estop=lambda: bool(pressed), extra=extra)
+        else:
+            done = run_station(spec, episodes, infer, out, prefix, name, prompt, seconds or 60.0, config,
+                               estop=lambda: bool(pressed), extra=extra,
+                               between=lambda i: typer.prompt(f"reset the scene for episode {i + 1}, then Enter",
+                                                              default="", show_default=False))
         for ep in done:
             s = ep.result
             lat = sorted(s.latencies) or [0.0]
-            rows.append([ep.folder.name, f"{ep.score}/{ep.max_score}", s.stop_reason, len(s.steps), s.chunks,
+            score = f"{ep.score}/{ep.max_score}" if ep.score is not None else "-"
+            rows.append([ep.folder.name, score, s.stop_reason, len(s.steps), s.chunks,
                          f"{1000 * lat[len(lat) // 2]:.0f}", max(s.prefixes, default=0), s.clamped])
     finally:
         signal.signal(signal.SIGINT, previous)
     from abc_cli.output import print_table
 
     print_table(["episode", "score", "stop", "steps", "chunks", "latency ms (p50)", "prefix", "clamped"],
-                rows, f"{len(rows)} episode(s) on the {station} station, recorded in {out}")
+                rows, f"{len(rows)} episode(s) on the {spec.name if spec else 'sim'} station, recorded in {out}")
     if dataset:
         from flows.prepare_data import prepare_data
 
-        prepare_data([str(ep.folder) for ep in done], "recorder", dataset, category=sim_task.category)
+        prepare_data([str(ep.folder) for ep in done], "recorder", dataset, category=category)
         console.print(f"ingested into dataset {dataset}")

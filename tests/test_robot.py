@@ -65,8 +65,9 @@ def test_a_sim_station_deploys_a_checkpoint_served_by_abc_serve_policy(policy_se
     from catalog import Catalog
 
     proc, url = policy_server
-    run = subprocess.run([ABC, "robot", "run", "--policy", url, "--seconds", "2", "--image-size", "64",
-                          "--seed", "20000", "--dataset", "robot-sim"], capture_output=True, text=True, timeout=600)
+    run = subprocess.run([ABC, "robot", "run", "--policy", url, "--seconds", "2", "--image-size", "64", "--seed",
+                          "20000", "--dataset", "robot-sim", "--deadline", "10"], capture_output=True, text=True,
+                         timeout=600)
     assert run.returncode == 0, run.stdout + run.stderr
     assert "ingested into dataset robot-sim" in run.stdout
     folders = list((workspace.data_dir / "robot" / "bottles").glob("episode_*"))
@@ -95,7 +96,7 @@ def test_a_killed_server_makes_the_arms_hold_then_go_home(policy_server, tmp_pat
             proc.wait(timeout=10)
         return infer(observation, prefix)
 
-    config = DeployConfig(horizon=8, hold_s=0.5, home_s=5.0)
+    config = DeployConfig(horizon=8, hold_s=0.5, home_s=5.0, deadline_s=10.0)  # lost by the kill, not by slowness
     (episode,) = run_sim_station("bottles:bottles=1", [20001], then_killed, tmp_path / "out", "killed",
                                  image_size=64, max_seconds=20, config=config)
     result = episode.result
@@ -142,3 +143,58 @@ def test_real_eval_run_deploys_the_next_trial_keeps_its_rollout_and_takes_its_sc
     second = cli.invoke(app, ["real-eval", "run", "--image-size", "64", "--item", "bottle0 in bin=0"])
     assert second.exit_code == 0, second.output
     assert catalog.rows("SELECT count(*) AS n FROM trials WHERE status = 'queued'")[0]["n"] == 0
+
+
+def test_a_station_from_yaml_with_a_keyboard_pedal_whose_e_stop_holds_the_arms(checkpoint, tmp_path):
+    """The sim arms and cameras with the keyboard pedal on a pseudo-terminal, launched from YAML: pressing 'e'
+    mid-episode stops it, and the arms hold."""
+    import pty
+
+    from abc_core.robot.nodes import StationSpec
+    from abc_core.robot.run import local_policy, run_station
+
+    master, slave = pty.openpty()
+    scene = '{task: "bottles:bottles=1", seed: 20002, image_size: 64}'
+    cameras = "\n".join(
+        f"  - {{name: camera-{r}, kind: sim-camera, rate_hz: 30, publishes: [camera/{r}], subscribes: [sim/qpos],"
+        f" options: {{task: 'bottles:bottles=1', seed: 20002, image_size: 64, role: {r}}}}}"
+        for r in layout.CAMERA_ROLES)
+    config = tmp_path / "station.yaml"
+    config.write_text(f"""name: desk
+nodes:
+  - {{name: arms, kind: sim-arms, rate_hz: 30, publishes: [arms/state, sim/qpos, sim/rubric],
+     subscribes: [arms/command, sim/reset], options: {scene}}}
+{cameras}
+  - {{name: pedal, kind: keyboard-pedal, rate_hz: 60, publishes: [pedal], options: {{tty: {os.ttyname(slave)}}}}}
+clients:
+  deploy: [arms/command, sim/reset]
+""")
+    infer, _ = local_policy(checkpoint, "throw the plastic bottles into the bin")
+    calls = {"n": 0}
+
+    def presses_e_after_three_chunks(observation, prefix):
+        calls["n"] += 1
+        if calls["n"] == 5:  # the warm-up call, then three chunks
+            os.write(master, b"e")
+        return infer(observation, prefix)
+
+    (episode,) = run_station(StationSpec.from_yaml(config), 1, presses_e_after_three_chunks, tmp_path / "out",
+                             "pedal", "bottles", "throw the plastic bottles into the bin", 20.0,
+                             DeployConfig(hold_s=0.5, deadline_s=10.0))  # a slow machine is not the point
+    result = episode.result
+    assert result.stop_reason == "e-stop" and result.chunks >= 3
+    held = [s.command for s in result.steps if s.phase == "hold"]
+    assert len(held) == 15 and all(np.array_equal(h, held[0]) for h in held)  # held, not sent home
+    assert (episode.folder / "episode.json").is_file()
+    os.close(master)
+    os.close(slave)
+
+
+def test_the_yam_station_config_parses_and_a_missing_driver_names_its_extra():
+    from abc_core.robot.nodes import NodeSpec, StationSpec, launch
+
+    spec = StationSpec.from_yaml(Path(__file__).parents[1] / "docs" / "robot" / "yam_station.yaml")
+    assert {n.kind for n in spec.nodes} == {"yam-arm", "d405-camera", "pedal", "gello-leader"}
+    camera = next(n for n in spec.nodes if n.kind == "d405-camera")
+    with pytest.raises(RuntimeError, match=r"node camera-top failed to start(.|\n)*pip install -e '.\[robot\]'"):
+        launch(StationSpec("one", (NodeSpec(camera.name, camera.kind, 30, camera.publishes, (), camera.options),)))

@@ -197,6 +197,11 @@ class Node:
 NODE_KINDS = {
     "sim-arms": "abc_core.robot.sim_nodes:SimArmsNode",
     "sim-camera": "abc_core.robot.sim_nodes:SimCameraNode",
+    "yam-arm": "abc_core.robot.devices:YamArmNode",
+    "gello-leader": "abc_core.robot.devices:GelloLeaderNode",
+    "d405-camera": "abc_core.robot.devices:D405CameraNode",
+    "pedal": "abc_core.robot.devices:PedalNode",
+    "keyboard-pedal": "abc_core.robot.devices:KeyboardPedalNode",
 }
 
 

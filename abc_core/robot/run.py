@@ -109,3 +109,30 @@ def run_sim_station(task_spec: str, seeds: list[int], infer: Infer, out: Path, e
             if estop():
                 break
     return episodes
+
+
+def run_station(spec, episodes: int, infer: Infer, out: Path, episode_prefix: str, task: str, prompt: str,
+                max_seconds: float, config: DeployConfig = DeployConfig(), estop=lambda: False,
+                between=lambda episode: None, extra: dict | None = None) -> list[Episode]:
+    """Deployed episodes on a station from its `StationSpec` (a real one: the operator resets the scene
+    `between` episodes and scores them afterwards); the pedal's e-stop button stops an episode like `estop`."""
+    from abc_core.robot.nodes import launch
+    from abc_core.robot.station import StationRobot
+
+    done = []
+    with launch(spec) as station:
+        robot = StationRobot(station)
+        robot.wait_ready()
+        infer(robot.get_observation(), None)  # warm up
+        for i in range(episodes):
+            if i:
+                between(i)
+            pressed = robot.presses()["estop"]
+            folder, result = deploy_episode(
+                robot, infer, out, f"{episode_prefix}-{i:03d}", task, prompt, round(max_seconds * 30), config=config,
+                estop=lambda p=pressed: estop() or robot.presses()["estop"] > p,
+                extra={"station": spec.name, **(extra or {})})
+            done.append(Episode(folder, result))
+            if result.stop_reason == "e-stop":
+                break
+    return done

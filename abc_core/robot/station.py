@@ -1,6 +1,7 @@
 """A launched station behind the `Robot` protocol the deployment loop drives: the newest arm state and camera images
-from the station's nodes, commands published to its arms. The topics are the same on the simulated and the real
-station: arms/state, arms/command, camera/<role>."""
+from the station's nodes, commands published to its arms. The simulated and the real station share the topics
+(arms/command, camera/<role>, pedal), but for the state: one arms/state from the simulator, arm/<side>/state from
+each real arm."""
 
 from __future__ import annotations
 
@@ -9,8 +10,10 @@ import time
 import numpy as np
 
 from abc_core import layout
+from abc_core.robot.devices import BUTTONS, PEDAL
 from abc_core.robot.nodes import Endpoint, Launched
 from abc_core.robot.sim_nodes import ARMS_COMMAND, ARMS_STATE, RESET, RUBRIC, camera_topic
+from abc_core.sim.station import SIDES
 
 
 class StationFault(RuntimeError):
@@ -18,9 +21,15 @@ class StationFault(RuntimeError):
 
 
 class StationRobot:
+    """The arms' state from arms/state (the simulated station) or from each arm's arm/<side>/state (a real one);
+    the pedal's presses where the station has one."""
+
     def __init__(self, station: Launched, client: str = "deploy", stale_s: float = 0.5, extra: tuple[str, ...] = ()):
+        published = {t for node in station.spec.nodes for t in node.publishes}
         self.cameras = {role: camera_topic(role) for role in layout.CAMERA_ROLES}
-        self.topics = (ARMS_STATE, *self.cameras.values(), *extra)
+        self.state_topics = (ARMS_STATE,) if ARMS_STATE in published else tuple(f"arm/{s}/state" for s in SIDES)
+        self.pedal = PEDAL if PEDAL in published else None
+        self.topics = (*self.state_topics, *self.cameras.values(), *([self.pedal] if self.pedal else []), *extra)
         self.endpoint: Endpoint = station.client(client, self.topics)
         self.stale_s = stale_s
 
@@ -28,16 +37,29 @@ class StationRobot:
         self.endpoint.wait_for(self.topics, timeout_s)
 
     def get_observation(self) -> dict:
-        self.endpoint.drain()
-        latest = self.endpoint.latest
-        for topic in self.topics:
-            if topic not in latest:
-                raise StationFault(f"nothing received on {topic} yet (call wait_ready first)")
-            if latest[topic].age_s > self.stale_s:
-                raise StationFault(f"{topic} from {latest[topic].node} is {latest[topic].age_s:.2f} s old: the node "
-                                   "stopped publishing")
+        """The newest of every topic. After a pause the sockets hold a few old messages (their high-water marks drop
+        the newer ones), so an old message is drained away for up to `stale_s` before it counts as a fault."""
+        latest, deadline = self.endpoint.latest, time.monotonic() + self.stale_s
+        while True:
+            self.endpoint.drain()
+            missing = [t for t in self.topics if t not in latest]
+            if missing:
+                raise StationFault(f"nothing received on {', '.join(missing)} yet (call wait_ready first)")
+            stale = [t for t in self.topics if latest[t].age_s > self.stale_s]
+            if not stale:
+                break
+            if time.monotonic() > deadline:
+                raise StationFault(f"{stale[0]} from {latest[stale[0]].node} is {latest[stale[0]].age_s:.2f} s old: "
+                                   "the node stopped publishing")
+            self.endpoint.sub.poll(5)
         return {"images": {role: latest[t].data["image"] for role, t in self.cameras.items()},
-                "state": np.asarray(latest[ARMS_STATE].data, float)}
+                "state": np.concatenate([np.asarray(latest[t].data, float) for t in self.state_topics])}
+
+    def presses(self) -> dict[str, int]:
+        """Each pedal button's presses so far (zeros without a pedal)."""
+        self.endpoint.drain()
+        message = self.endpoint.latest.get(self.pedal) if self.pedal else None
+        return dict.fromkeys(BUTTONS, 0) | (message.data["counts"] if message else {})
 
     def send_action(self, action14: np.ndarray) -> None:
         self.endpoint.publish(ARMS_COMMAND, np.asarray(action14, np.float64))
