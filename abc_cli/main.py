@@ -307,14 +307,17 @@ def dagger(checkpoint: str | None = typer.Argument(None, help="where to start (d
            stall_s: float = typer.Option(6.0, "--stall-s", help="the expert takes over after this long without "
                                          "progress"),
            workers: int = typer.Option(2, "--workers", "-j", help="rollout and trial processes"),
+           collected: Path | None = typer.Option(None, "--collected", help="episodes collected on a station "
+                                                 "(abc robot dagger) to train from, instead of sim rollouts"),
            train: DaggerConfig = DaggerConfig()) -> None:
-    """One DAgger round in simulation (the `dagger-round` flow): rollouts with the expert watching, 80:10:10
-    training from the checkpoint, sim scores before and after, all in the catalog."""
+    """One DAgger round (the `dagger-round` flow): rollouts in simulation with the expert watching, or the
+    episodes collected on a station; 80:10:10 training from the checkpoint, sim scores before and after, all in
+    the catalog."""
     from flows.dagger_round import dagger_round
 
     try:
         row = dagger_round(checkpoint, task, episodes, eval_trials=eval_trials, stall_s=stall_s, workers=workers,
-                           train=train)
+                           train=train, collected=str(collected) if collected else None)
     except (KeyError, ValueError) as e:
         fail(str(e).strip("'\""))
     console.print(row)

@@ -157,3 +157,47 @@ def run(station: str = typer.Option("sim", "--station", help="sim (the simulated
 
         prepare_data([str(ep.folder) for ep in done], "recorder", dataset, category=category)
         console.print(f"ingested into dataset {dataset}")
+
+
+@app.command("dagger")
+def dagger(policy: str | None = typer.Option(None, "--policy", help="ws://HOST:PORT of a policy server"),
+           checkpoint: str | None = typer.Option(None, "--checkpoint", help="or a checkpoint (id or folder) run here"),
+           api_key: str | None = typer.Option(None, "--api-key", envvar="ABC_POLICY_API_KEY"),
+           task: str = typer.Option("bottles:bottles=1", "--task", help="the sim task"),
+           seed: int = typer.Option(40000, "--seed", help="the first scene's seed"),
+           episodes: int = typer.Option(1, "--episodes", "-n"),
+           seconds: float | None = typer.Option(None, "--seconds", help="cap on an episode (default: the task's)"),
+           leader: str = typer.Option("careful", "--leader", help="the sim expert's style, moving the leader arms"),
+           tty: str = typer.Option("/dev/tty", "--tty", help="the terminal whose keys are the pedal"),
+           out: Path | None = typer.Option(None, "--out", help="default: the workspace's data/robot-dagger/<time>"),
+           image_size: int = typer.Option(224, "--image-size"),
+           deadline: float = typer.Option(1.0, "--deadline")) -> None:
+    """Collect DAgger episodes on the simulated station with the pedal on the keyboard: space starts an episode
+    and toggles between the policy and you (the leader arms, moved by the sim expert), m marks the intervention
+    as discarded, q ends the episode, e is the e-stop. Then train a round from them: abc dagger CHECKPOINT
+    --collected OUT."""
+    from abc_cli.output import print_table
+    from abc_core.robot.collect import collect_on_sim_station
+    from abc_core.robot.deploy import DeployConfig
+    from abc_core.robot.run import local_policy, remote_policy
+    from abc_core.sim.tasks import make_task, parse_task
+
+    if (policy is None) == (checkpoint is None):
+        fail("give one of --policy ws://HOST:PORT or --checkpoint ID")
+    name, options = parse_task(task)
+    prompt = make_task(name, **options).prompt
+    out = out or Workspace.from_env().create().data_dir / "robot-dagger" / datetime.now().strftime("%Y%m%d-%H%M%S")
+    try:
+        infer, _ = remote_policy(policy, prompt, api_key) if policy else local_policy(checkpoint_folder(checkpoint),
+                                                                                    prompt)
+    except Exception as e:
+        fail(str(e))
+    done = collect_on_sim_station(
+        task, list(range(seed, seed + episodes)), infer, out, "dagger", image_size, seconds,
+        DeployConfig(deadline_s=deadline), leader, tty,
+        on_wait=lambda s: console.print(f"seed {s}: press space to start (q to stop collecting)"))
+    print_table(["episode", "stop", "steps", "intervention steps", "interventions", "discarded"],
+                [[c.folder.name, c.result.stop_reason, len(c.result.steps), c.intervention_steps,
+                  len(c.interventions), len(c.discarded)] for c in done], f"collected in {out}")
+    if done:
+        console.print(f"train a round from them: abc dagger CHECKPOINT --collected {out}")

@@ -1,5 +1,6 @@
 """dagger-round: roll out the current policy with the scripted expert watching (unattended in sim: it takes
-over through a simulated passive leader when progress stalls or the policy strays), record every rollout,
+over through a simulated passive leader when progress stalls or the policy strays), or take the rollouts an
+operator collected on a station (`abc robot dagger`), record every rollout,
 prepare the episodes, continue training from the current checkpoint on the 80:10:10 mixture (previous data,
 this round's intervention segments, the rest of the round), score both checkpoints in sim, record the round.
 A rerun with the same parameters resumes: recorded rollouts, prepared episodes, training and scored trials
@@ -7,13 +8,15 @@ are all kept."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from prefect import flow, get_run_logger
 
 from abc_core.sim import EVAL_SEED
 from abc_core.train import DaggerConfig
 from abc_core.workspace import Workspace
 from flows.prepare_data import prepare_data
-from tasks.dagger import Stopwatch, mixture_parts, plan_round, record_round, rollouts
+from tasks.dagger import Stopwatch, collected_rollouts, mixture_parts, plan_round, record_round, rollouts
 from tasks.evaluate import evaluate_checkpoints
 from tasks.train import parent_checkpoint, run_training
 
@@ -24,14 +27,16 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
                  previous_where: str | None = None, previous_datasets: list[str] | None = None,
                  expert: str = "careful", stall_s: float = 6.0, stray_s: float = 0.5, prefix: int = 1,
                  horizon: int = 8, image_size: int = 224, workers: int = 2,
-                 train: DaggerConfig = DaggerConfig()) -> dict:
+                 train: DaggerConfig = DaggerConfig(), collected: str | None = None) -> dict:
     """`checkpoint`: where the round starts (default: the newest round's result for this task). `seed`: the
     rollouts' first seed (default: round r takes DAgger block r, so that no round replays another's placements).
     `previous_where`, `previous_datasets`: the earlier data, as SQL (train split); by default the data the parent
     checkpoint was trained on, drawn as its run drew it. `train`: the training settings (a partial dict is filled
-    from the DAgger recipe)."""
+    from the DAgger recipe). `collected`: a folder of episodes collected on a station (`abc robot dagger`) that
+    the round trains from instead of its own sim rollouts."""
     plan = plan_round(checkpoint, task, episodes, seed, {"train": train.__dict__, "expert": expert,
-                                                          "stall_s": stall_s, "stray_s": stray_s})
+                                                          "stall_s": stall_s, "stray_s": stray_s,
+                                                          "collected": collected})
     parent = parent_checkpoint(plan["checkpoint"])
     runner = {"prefix": prefix, "horizon": horizon, "expert": expert, "stall_s": stall_s, "stray_s": stray_s,
               "max_seconds": eval_seconds}
@@ -40,8 +45,12 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
     clock = Stopwatch()
     with clock("evaluation"):
         before = evaluate_checkpoints({parent.checkpoint_id: parent.path}, **evaluation)
-    with clock("rollout"):
-        recorded = rollouts(parent.path, task, plan["seeds"], str(out), plan["round_id"], image_size, runner, workers)
+    if collected:
+        out, recorded = Path(collected), collected_rollouts(collected)
+    else:
+        with clock("rollout"):
+            recorded = rollouts(parent.path, task, plan["seeds"], str(out), plan["round_id"], image_size, runner,
+                                workers)
     with clock("data pipeline"):
         prepare_data([str(out)], "recorder", plan["dataset"], category="pick-and-place", val_fraction=0.0,
                      image_size=image_size)

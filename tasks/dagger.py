@@ -16,7 +16,7 @@ from prefect.cache_policies import NONE
 from abc_core.dagger.mixture import round_parts
 from abc_core.dagger.sim import TeleopTrigger, dagger_rollout
 from abc_core.data.dataset import EpisodeRef
-from abc_core.episode import episode_folder
+from abc_core.episode import FOLDER_GLOB, episode_folder
 from abc_core.eval.runner import ChunkingPolicy
 from abc_core.formats.source import source_path
 from abc_core.sim import DAGGER_BLOCK, DAGGER_SEED
@@ -93,6 +93,24 @@ def rollouts(checkpoint_path: str, task_spec: str, seeds: list[int], out: str, r
              runner: dict, workers: int) -> list[dict]:
     jobs = [(checkpoint_path, task_spec, s, out, f"{round_id}-seed{s:05d}", image_size, runner) for s in seeds]
     return fan_out(rollout, jobs, "DAgger rollouts", workers=workers, processes=True)
+
+
+@task(name="dagger-collected", cache_policy=NONE)
+def collected_rollouts(folder: str) -> list[dict]:
+    """What a station's collection recorded: per episode its steps and intervention steps (the recorder format's
+    interventions.npy); a folder with none is refused."""
+    found = []
+    for episode_json in sorted(Path(folder).glob(f"**/{FOLDER_GLOB}/episode.json")):
+        flags = episode_json.parent / "interventions.npy"
+        if not flags.is_file():
+            raise ValueError(f"{episode_json.parent}: no interventions.npy; a DAgger round takes episodes recorded "
+                             "with their intervention flags (abc robot dagger)")
+        marked = np.load(flags)
+        found.append({"episode_id": json.loads(episode_json.read_text())["episode_id"], "steps": len(marked),
+                      "intervention_steps": int(marked.sum())})
+    if not found:
+        raise ValueError(f"{folder}: no recorded episodes")
+    return found
 
 
 @task(name="dagger-mixture", cache_policy=NONE)

@@ -163,3 +163,34 @@ def test_grippers_are_clamped_to_their_stroke():
         target[GRIPPERS] = [5.0, -5.0]
         command = filt(target)
     assert command[GRIPPERS].tolist() == [1.0, 0.0]
+
+
+def test_an_operator_takes_over_and_hands_back_with_their_last_commands_as_the_prefix():
+    lim = limits(ramp_s=0)
+    prefixes = []
+    operator_pose = HOME.copy()
+    operator_pose[0] += 0.3
+
+    def policy(observation, prefix):
+        prefixes.append(None if prefix is None else prefix.copy())
+        chunk = np.tile(HOME, (layout.CHUNK, 1))
+        if prefix is not None:
+            chunk[: len(prefix)] = prefix
+        return chunk
+
+    robot = KinematicRobot(HOME)
+    steps = {"n": 0}
+
+    def operator(observation):
+        steps["n"] += 1
+        return operator_pose if 20 < steps["n"] <= 50 else None
+
+    result = Deployment(robot, policy, SafetyFilter(lim), DeployConfig(horizon=8)).run(90, teleop=operator)
+    phases = [s.phase for s in result.steps]
+    assert phases[20:50] == ["teleop"] * 30 and "teleop" not in phases[50:]
+    operated = [s.command for s in result.steps[20:50]]
+    assert operated[-1][0] == pytest.approx(HOME[0] + 0.3)  # the operator's pose, reached at the speed limit
+    handback = next(p for p in prefixes if p is not None and np.allclose(p[-1], operated[-1]))
+    np.testing.assert_allclose(handback, np.stack(operated)[-len(handback):])  # exactly what they executed
+    after = [s for s in result.steps[50:] if s.phase == "policy"]
+    assert after and not np.allclose(after[0].command, operated[-1])  # the policy went on, not back over it

@@ -198,3 +198,56 @@ def test_the_yam_station_config_parses_and_a_missing_driver_names_its_extra():
     camera = next(n for n in spec.nodes if n.kind == "d405-camera")
     with pytest.raises(RuntimeError, match=r"node camera-top failed to start(.|\n)*pip install -e '.\[robot\]'"):
         launch(StationSpec("one", (NodeSpec(camera.name, camera.kind, 30, camera.publishes, (), camera.options),)))
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_a_pedal_driven_dagger_collection_records_interventions_and_a_round_trains_from_it(checkpoint, workspace):
+    """On the sim station: the operator starts the episode with the pedal, takes over after two chunks (the sim
+    expert moves the leader arms), hands back after 2.5 s, and ends it two chunks later; the recording has the
+    intervention flagged, and a dagger round trains from it."""
+    import pty
+    import threading
+
+    from abc_core.robot.collect import collect_on_sim_station
+    from abc_core.robot.run import local_policy
+    from catalog import Catalog
+    from flows.dagger_round import dagger_round
+    from flows.prepare_data import prepare_data
+
+    master, slave = pty.openpty()
+    press = {"key": lambda k: os.write(master, k.encode())}
+    infer, _ = local_policy(checkpoint, "throw the plastic bottles into the bin")
+    calls = {"n": 0, "handed_back": None}
+
+    def operator_watching(observation, prefix):
+        calls["n"] += 1
+        if calls["n"] == 3:  # the warm-up, then two chunks: take over, hand back 2.5 s later
+            press["key"](" ")
+            threading.Timer(2.5, lambda: (calls.update(handed_back=calls["n"]), press["key"](" "))).start()
+        elif calls["handed_back"] is not None and calls["n"] == calls["handed_back"] + 3:
+            press["key"]("q")  # two chunks after handing back: end the episode
+        return infer(observation, prefix)
+
+    out = workspace.data_dir / "collected"
+    (episode,) = collect_on_sim_station("bottles:bottles=1", [20003], operator_watching, out, "dagger",
+                                        image_size=64, max_seconds=30, tty=os.ttyname(slave),
+                                        config=DeployConfig(deadline_s=10.0), on_wait=lambda seed: press["key"](" "))
+    os.close(master)
+    os.close(slave)
+    assert episode.result.stop_reason == "done"  # ended by the pedal
+    flags = np.load(episode.folder / "interventions.npy")
+    assert len(episode.interventions) == 1 and 60 <= flags.sum() <= 90  # 2.5 s under the operator
+    start, end = episode.interventions[0]
+    assert flags[start:end].all() and not flags[:start].any() and not flags[end:].any()
+    commands = np.load(episode.folder / "actions.npy")
+    assert np.abs(commands[end - 1] - commands[start]).max() > 0.02  # the leader arms moved the followers
+
+    catalog = Catalog(workspace.catalog_path)
+    catalog.record_checkpoint("robot/step_1", "robot", 1, "tiny", "adaln", str(checkpoint), None, None, {})
+    prepare_data([str(out)], "recorder", "collected-before", category="pick-and-place", val_fraction=0.0,
+                 image_size=64)
+    row = dagger_round("robot/step_1", "bottles:bottles=1", eval_trials=1, eval_seconds=1.0, image_size=64,
+                       previous_datasets=["collected-before"], collected=str(out),
+                       train={"steps": 2, "batch_size": 2})
+    assert row["episodes"] == 1 and row["intervention_steps"] == int(flags.sum())
+    assert catalog.checkpoint(row["new_checkpoint"])["parent"] == "robot/step_1"

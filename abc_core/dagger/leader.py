@@ -1,7 +1,8 @@
 """The passive-leader mapping (the ABC paper's intervention method, no motors in the leader arms): when an
 intervention starts, take the forward kinematics of leader and follower; at every step, apply the leader tool's
 motion since then to the follower's start pose — its translation in the world frame, its rotation about the tool
-point — and solve the follower's joints with mink IK. Grippers follow the leader's directly."""
+point — and solve the follower's joints with mink IK. Grippers follow the leader's directly. In simulation,
+`SimulatedLeader` moves the leader arms as a human would, by the tool motion an expert wants."""
 
 from __future__ import annotations
 
@@ -54,3 +55,26 @@ class LeaderMapping:
 
     def stop(self) -> None:
         self._joints = None
+
+
+class SimulatedLeader:
+    """The leader arms as a human moves them: grabbed in the follower's pose (the operator matches it by eye
+    first, so every later motion stays in reach), then moved by the tool motion the human wants the follower
+    to make (the expert's commands), solved through the leader's own IK."""
+
+    def __init__(self, ik: BimanualIK):
+        self.ik = ik
+
+    def grab(self, follower14: np.ndarray) -> np.ndarray:
+        self._joints = np.asarray(follower14, float).copy()
+        self._leader0 = {s: self.ik.tcp_pose(self._joints, s) for s in SIDES}
+        self._follower0 = {s: self.ik.tcp_pose(follower14, s) for s in SIDES}
+        return self._joints.copy()
+
+    def move(self, wanted14: np.ndarray) -> np.ndarray:
+        # the leader moves the way the expert wants the follower's tool to move
+        targets = {s: carry_motion(self._follower0[s], self.ik.tcp_pose(wanted14, s), self._leader0[s])
+                   for s in SIDES}
+        self._joints = self.ik.solve(self._joints, targets)
+        self._joints[list(layout.GRIPPER_INDICES)] = wanted14[list(layout.GRIPPER_INDICES)]
+        return self._joints.copy()

@@ -20,7 +20,7 @@ import numpy as np
 
 from abc_core import layout
 from abc_core.dagger.intervention import InterventionStateMachine, Mode
-from abc_core.dagger.leader import LeaderMapping, carry_motion
+from abc_core.dagger.leader import LeaderMapping, SimulatedLeader
 from abc_core.eval.runner import ChunkingPolicy
 from abc_core.formats.recorder import EpisodeRecorder
 from abc_core.sim.demos import segments
@@ -36,29 +36,6 @@ PATH_BOX = ((0.05, 0.70), (CENTRE_Y - 0.55, CENTRE_Y + 0.55), (-0.005, 0.45))  #
 class TeleopTrigger:
     stall_s: float = 6.0
     stray_s: float = 0.5
-
-
-class SimulatedLeader:
-    """The leader arms as a human moves them: grabbed in the follower's pose (the operator matches it by eye
-    first, so every later motion stays in reach), then moved by the tool motion the human wants the follower
-    to make (the expert's commands), solved through the leader's own IK."""
-
-    def __init__(self, ik: BimanualIK):
-        self.ik = ik
-
-    def grab(self, follower14: np.ndarray) -> np.ndarray:
-        self._joints = np.asarray(follower14, float).copy()
-        self._leader0 = {s: self.ik.tcp_pose(self._joints, s) for s in SIDES}
-        self._follower0 = {s: self.ik.tcp_pose(follower14, s) for s in SIDES}
-        return self._joints.copy()
-
-    def move(self, wanted14: np.ndarray) -> np.ndarray:
-        # the leader moves the way the expert wants the follower's tool to move
-        targets = {s: carry_motion(self._follower0[s], self.ik.tcp_pose(wanted14, s), self._leader0[s])
-                   for s in SIDES}
-        self._joints = self.ik.solve(self._joints, targets)
-        self._joints[list(layout.GRIPPER_INDICES)] = wanted14[list(layout.GRIPPER_INDICES)]
-        return self._joints.copy()
 
 
 @dataclass

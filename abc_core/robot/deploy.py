@@ -47,7 +47,8 @@ class Step:
     t: float  #: seconds since the episode's first step
     state: np.ndarray  #: measured before the command
     command: np.ndarray  #: what was sent, after the safety filter
-    phase: str  #: "policy", "waiting" (no action yet: holding), "hold" or "home" (after a stop)
+    #: "policy", "teleop" (an operator's), "waiting" (no action yet: holding), "hold" or "home" (after a stop)
+    phase: str
     late: float  #: how late this tick came (s)
     images: dict | None = None
 
@@ -69,7 +70,7 @@ class DeployResult:
     @property
     def duration_s(self) -> float:
         """The episode's length until it stopped (the hold and the way home after a stop not counted)."""
-        return sum(s.phase in ("policy", "waiting") for s in self.steps) / layout.FPS
+        return sum(s.phase in ("policy", "teleop", "waiting") for s in self.steps) / layout.FPS
 
 
 class Deployment:
@@ -91,23 +92,35 @@ class Deployment:
         return int(np.clip(need, self.config.min_prefix, self.chunk - self.config.horizon))
 
     def run(self, max_steps: int, estop: Callable[[], bool] = lambda: False,
-            done: Callable[[Step], bool] | None = None, record: Callable[[Step], None] | None = None
-            ) -> DeployResult:
+            done: Callable[[Step], bool] | None = None, record: Callable[[Step], None] | None = None,
+            teleop: Callable[[dict], np.ndarray | None] | None = None) -> DeployResult:
         """Up to `max_steps` control steps of the policy; `done(step)` returning True ends the episode (a rubric's
         success, an operator's button). Then, after a loss, the hold and the way home. `record(step)` sees every
         step, the hold and the way home included, with the images observed before its command (`Step.images`,
-        dropped from the result afterwards)."""
+        dropped from the result afterwards). `teleop(observation)` (DAgger) returns the operator's target while
+        they are in control, else None: their steps are executed instead of the policy's (phase "teleop"), and
+        when they hand back, the policy's next chunk continues from the last of them, pinned as its prefix."""
         cfg, result = self.config, DeployResult()
         keep_images = record is not None
         observation = self.robot.get_observation()
         self.safety.start(observation["state"])
         queue: deque[np.ndarray] = deque()
         pending: Future | None = None
-        launched = (0, 0, 0.0)  # step, prefix length, time of the request in flight
+        launched = (0, 0, 0.0, False)  # step, prefix length, time of the request, prefix already executed
+        operated: deque[np.ndarray] = deque(maxlen=self.chunk - cfg.horizon)  # the operator's last commands
+        was_teleop = False
         rate, t0 = Rate(cfg.fps), time.perf_counter()
         idle_since = 0.0
         pool = ThreadPoolExecutor(1, thread_name_prefix="policy")
         step = 0
+
+        def ask(observation: dict, images: dict | None, prefix: list, executed: bool) -> tuple[Future, tuple]:
+            """Request the next chunk in the background, `prefix` pinned (executing now, or `executed` already)."""
+            view = {"images": images if images is not None else dict(observation["images"]),
+                    "state": np.asarray(observation["state"], float)}
+            result.prefixes.append(len(prefix))
+            future = pool.submit(self.infer, view, np.stack(prefix) if prefix else None)
+            return future, (step, len(prefix), time.perf_counter() - t0, executed)
         try:
             while step < max_steps:
                 late = rate.sleep() if step else 0.0
@@ -117,37 +130,46 @@ class Deployment:
                     break
                 observation = self.robot.get_observation()
                 images = dict(observation["images"]) if keep_images or pending is None else None
-                if pending is not None and pending.done():
-                    try:
-                        chunk = np.asarray(pending.result(), float)
-                    except Exception as exc:  # the server died, refused, or missed its deadline
-                        result.stop_reason = f"policy lost: {exc}"
-                        break
-                    if chunk.shape != (self.chunk, layout.DIM):
-                        result.stop_reason = f"policy lost: a chunk of shape {chunk.shape}, expected " \
-                                             f"({self.chunk}, {layout.DIM})"
-                        break
-                    ran = step - launched[0]  # actions executed since the request: the prefix, or more if late
-                    queue = deque(chunk[ran: launched[1] + cfg.horizon])
-                    result.latencies.append(time.perf_counter() - t0 - launched[2])
-                    result.chunks += 1
-                    pending = None
-                if pending is None and len(queue) <= self.prefix_length(result.latencies):
-                    d = min(len(queue), self.prefix_length(result.latencies))
-                    prefix = np.stack(list(queue)[:d]) if d else None
-                    view = {"images": images if images is not None else dict(observation["images"]),
-                            "state": np.asarray(observation["state"], float)}
-                    pending = pool.submit(self.infer, view, prefix)
-                    launched = (step, d, time.perf_counter() - t0)
-                    result.prefixes.append(d)
-                if queue:
-                    command, phase, idle_since = self.safety(queue.popleft()), "policy", now
+                target = teleop(observation) if teleop is not None else None
+                if target is not None:  # the operator is in control: nothing the policy planned is executed
+                    command, phase, idle_since = self.safety(target), "teleop", now
+                    operated.append(command)
+                    queue.clear()
+                    pending, was_teleop = None, True  # a chunk still being computed is dropped when it comes
                 else:
-                    command, phase = self.safety.hold(), "waiting"
-                    deadline = cfg.first_deadline_s if not result.chunks else cfg.deadline_s
-                    if now - idle_since > deadline:
-                        result.stop_reason = f"policy lost: no action for {deadline:.1f} s"
-                        break
+                    if was_teleop:  # handed back: the next chunk continues from the operator's last commands
+                        d = min(len(operated), self.prefix_length(result.latencies))
+                        pending, launched = ask(observation, images, list(operated)[len(operated) - d:], True)
+                        operated.clear()
+                        was_teleop = False
+                    if pending is not None and pending.done():
+                        try:
+                            chunk = np.asarray(pending.result(), float)
+                        except Exception as exc:  # the server died, refused, or missed its deadline
+                            result.stop_reason = f"policy lost: {exc}"
+                            break
+                        if chunk.shape != (self.chunk, layout.DIM):
+                            result.stop_reason = f"policy lost: a chunk of shape {chunk.shape}, expected " \
+                                                 f"({self.chunk}, {layout.DIM})"
+                            break
+                        if launched[3]:  # the prefix was the operator's, already executed: go on after it
+                            queue = deque(chunk[launched[1]: launched[1] + cfg.horizon])
+                        else:  # actions executed since the request: the prefix, or more if late
+                            queue = deque(chunk[step - launched[0]: launched[1] + cfg.horizon])
+                        result.latencies.append(time.perf_counter() - t0 - launched[2])
+                        result.chunks += 1
+                        pending = None
+                    if pending is None and len(queue) <= self.prefix_length(result.latencies):
+                        d = min(len(queue), self.prefix_length(result.latencies))
+                        pending, launched = ask(observation, images, list(queue)[:d], False)
+                    if queue:
+                        command, phase, idle_since = self.safety(queue.popleft()), "policy", now
+                    else:
+                        command, phase = self.safety.hold(), "waiting"
+                        deadline = cfg.first_deadline_s if not result.chunks else cfg.deadline_s
+                        if now - idle_since > deadline:
+                            result.stop_reason = f"policy lost: no action for {deadline:.1f} s"
+                            break
                 self.robot.send_action(command)
                 executed = Step(now, np.asarray(observation["state"], float), command, phase, late,
                                 images if keep_images else None)

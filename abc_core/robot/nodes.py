@@ -197,6 +197,7 @@ class Node:
 NODE_KINDS = {
     "sim-arms": "abc_core.robot.sim_nodes:SimArmsNode",
     "sim-camera": "abc_core.robot.sim_nodes:SimCameraNode",
+    "sim-leader": "abc_core.robot.sim_nodes:SimLeaderNode",
     "yam-arm": "abc_core.robot.devices:YamArmNode",
     "gello-leader": "abc_core.robot.devices:GelloLeaderNode",
     "d405-camera": "abc_core.robot.devices:D405CameraNode",

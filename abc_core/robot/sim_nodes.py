@@ -1,10 +1,12 @@
 """Simulated stand-ins for the station's devices, so a whole station runs on one machine over real sockets: the
-arms (MuJoCo physics of a task's scene in real time at 30 Hz) and one node per rendered camera (each with its own
-copy of the scene, posed from the arms node's published qpos).
+arms (MuJoCo physics of a task's scene in real time at 30 Hz), one node per rendered camera (each with its own
+copy of the scene, posed from the arms node's published qpos), and leader arms that the sim expert moves when an
+intervention starts, as a human would move the GELLO leaders.
 
 Topics: arms/command (14,) in; arms/state (14,), sim/qpos {"seed", "qpos"}, sim/rubric {"seed", "score",
 "max_score", "progress", "strict_success", "items", "time_s"} out; sim/reset {"seed"} in (a new episode);
-camera/<role> {"image": (S, S, 3) uint8, "seed"} out."""
+camera/<role> {"image": (S, S, 3) uint8, "seed"} out; leader/joints (14,) out, dagger/mode {"mode"} in (from the
+collection loop: "teleop" while an operator is in control)."""
 
 from __future__ import annotations
 
@@ -17,21 +19,28 @@ from abc_core.robot.nodes import Node, NodeSpec, StationSpec
 
 ARMS_STATE, ARMS_COMMAND = "arms/state", "arms/command"
 QPOS, RUBRIC, RESET = "sim/qpos", "sim/rubric", "sim/reset"
+LEADER, DAGGER_MODE = "leader/joints", "dagger/mode"
 
 
 def camera_topic(role: str) -> str:
     return f"camera/{role}"
 
 
-def sim_station(task_spec: str, seed: int, image_size: int = layout.IMAGE_SIZE, rate_hz: float = layout.FPS
-                ) -> StationSpec:
+def sim_station(task_spec: str, seed: int, image_size: int = layout.IMAGE_SIZE, rate_hz: float = layout.FPS,
+                leader: str | None = None, pedal: dict | None = None) -> StationSpec:
     """The simulated YAM station for a task: arms and three cameras, and the deployment loop as the client that
-    sends commands and resets."""
+    sends commands and resets; for DAgger, leader arms the sim expert moves in the `leader` style, and a
+    keyboard pedal (`pedal`: its options, e.g. {"tty": ...})."""
     common = {"task": task_spec, "seed": seed, "image_size": image_size}
     nodes = [NodeSpec("arms", "sim-arms", rate_hz, (ARMS_STATE, QPOS, RUBRIC), (ARMS_COMMAND, RESET), common)]
     nodes += [NodeSpec(f"camera-{role}", "sim-camera", rate_hz, (camera_topic(role),), (QPOS,),
                        {**common, "role": role}) for role in layout.CAMERA_ROLES]
-    return StationSpec("sim", tuple(nodes), {"deploy": (ARMS_COMMAND, RESET)})
+    if leader:
+        nodes.append(NodeSpec("leader", "sim-leader", rate_hz, (LEADER,), (QPOS, ARMS_STATE, DAGGER_MODE),
+                              {**common, "style": leader}))
+    if pedal is not None:
+        nodes.append(NodeSpec("pedal", "keyboard-pedal", 60.0, ("pedal",), (), pedal))
+    return StationSpec("sim", tuple(nodes), {"deploy": (ARMS_COMMAND, RESET, *((DAGGER_MODE,) if leader else ()))})
 
 
 def _env(options: dict, render: bool):
@@ -104,6 +113,52 @@ class SimCameraNode(Node):
         station.show(pose.data["qpos"])
         self.publish(self.topic, {"image": station.render((self.role,))[self.role], "seed": self.seed})
         self.rendered_seq = pose.seq
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class SimLeaderNode(Node):
+    """Leader arms moved by the sim expert: when an intervention starts (dagger/mode turns "teleop"), they are
+    grabbed in the follower's pose and then moved by the tool motion the expert, planning on this node's copy of
+    the scene (posed from sim/qpos), wants the follower to make; the collection loop maps them onto the follower
+    as it maps GELLO leaders. Between interventions they stay where they were left."""
+
+    def setup(self) -> None:
+        from abc_core.dagger.leader import SimulatedLeader
+        from abc_core.sim.ik import BimanualIK
+        from abc_core.sim.station import HOME
+
+        self.env = _env(self.options, render=False)
+        self.seed = int(self.options["seed"])
+        self.env.reset(self.seed)
+        self.leader = SimulatedLeader(BimanualIK(self.env.station.model))
+        self.joints, self.expert, self.intervention = HOME.copy(), None, None
+
+    def tick(self) -> None:
+        from abc_core.sim.experts import Driver, expert_for, style
+
+        pose, mode, state = (self.latest.get(t) for t in (QPOS, DAGGER_MODE, ARMS_STATE))
+        if pose is not None:
+            if pose.data["seed"] != self.seed:
+                self.seed = int(pose.data["seed"])
+                self.env.reset(self.seed)
+            self.env.station.show(pose.data["qpos"])
+        teleop = mode is not None and mode.data["mode"] == "teleop" and state is not None
+        if teleop and self.intervention != mode.t_ns:  # a new intervention: grab the leaders
+            self.intervention = mode.t_ns
+            follower = np.asarray(state.data, float)
+            driver = Driver(self.env.station, style(self.options["style"]), np.random.default_rng(self.seed),
+                            start=follower)
+            self.expert = expert_for(self.env.task.name)(self.env.task, driver)
+            self.joints = self.leader.grab(follower)
+        if teleop and self.expert is not None:
+            planned = next(self.expert, None)
+            if planned is not None:
+                self.joints = self.leader.move(planned[0])
+        elif not teleop:
+            self.expert = None
+        self.publish(LEADER, self.joints)
 
     def close(self) -> None:
         self.env.close()

@@ -12,7 +12,7 @@ import numpy as np
 from abc_core import layout
 from abc_core.robot.devices import BUTTONS, PEDAL
 from abc_core.robot.nodes import Endpoint, Launched
-from abc_core.robot.sim_nodes import ARMS_COMMAND, ARMS_STATE, RESET, RUBRIC, camera_topic
+from abc_core.robot.sim_nodes import ARMS_COMMAND, ARMS_STATE, LEADER, RESET, RUBRIC, camera_topic
 from abc_core.sim.station import SIDES
 
 
@@ -29,7 +29,10 @@ class StationRobot:
         self.cameras = {role: camera_topic(role) for role in layout.CAMERA_ROLES}
         self.state_topics = (ARMS_STATE,) if ARMS_STATE in published else tuple(f"arm/{s}/state" for s in SIDES)
         self.pedal = PEDAL if PEDAL in published else None
-        self.topics = (*self.state_topics, *self.cameras.values(), *([self.pedal] if self.pedal else []), *extra)
+        self.leader_topics = (LEADER,) if LEADER in published else tuple(
+            t for t in (f"leader/{s}/joints" for s in SIDES) if t in published)
+        self.topics = (*self.state_topics, *self.cameras.values(), *([self.pedal] if self.pedal else []),
+                       *self.leader_topics, *extra)
         self.endpoint: Endpoint = station.client(client, self.topics)
         self.stale_s = stale_s
 
@@ -54,6 +57,13 @@ class StationRobot:
             self.endpoint.sub.poll(5)
         return {"images": {role: latest[t].data["image"] for role, t in self.cameras.items()},
                 "state": np.concatenate([np.asarray(latest[t].data, float) for t in self.state_topics])}
+
+    def leader(self) -> np.ndarray:
+        """The leader arms' 14-D joints (a station without both leaders has none to give)."""
+        if len(self.leader_topics) not in (1, 2) or (len(self.leader_topics) == 1 and self.leader_topics[0] != LEADER):
+            raise StationFault("this station has no leader arms (a DAgger collection needs both)")
+        self.endpoint.drain()
+        return np.concatenate([np.asarray(self.endpoint.latest[t].data, float) for t in self.leader_topics])
 
     def presses(self) -> dict[str, int]:
         """Each pedal button's presses so far (zeros without a pedal)."""
