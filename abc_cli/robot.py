@@ -92,7 +92,7 @@ def run(station: str = typer.Option("sim", "--station", help="sim (the simulated
 
     from abc_core.robot.deploy import DeployConfig
     from abc_core.robot.nodes import StationSpec
-    from abc_core.robot.run import local_policy, remote_policy, run_sim_station, run_station
+    from abc_core.robot.run import local_policy, remote_policy, run_sim_station, run_station, summary
     from abc_core.sim.tasks import TASKS, make_task, parse_task
 
     if (policy is None) == (checkpoint is None):
@@ -141,11 +141,10 @@ def run(station: str = typer.Option("sim", "--station", help="sim (the simulated
                                between=lambda i: typer.prompt(f"reset the scene for episode {i + 1}, then Enter",
                                                               default="", show_default=False))
         for ep in done:
-            s = ep.result
-            lat = sorted(s.latencies) or [0.0]
+            s = summary(ep.result)
             score = f"{ep.score}/{ep.max_score}" if ep.score is not None else "-"
-            rows.append([ep.folder.name, score, s.stop_reason, len(s.steps), s.chunks,
-                         f"{1000 * lat[len(lat) // 2]:.0f}", max(s.prefixes, default=0), s.clamped])
+            rows.append([ep.folder.name, score, s["stop_reason"], s["steps"], s["chunks"],
+                         f"{s['latency_ms_p50']:.0f}", s["prefix_max"], s["clamped_steps"]])
     finally:
         signal.signal(signal.SIGINT, previous)
     from abc_cli.output import print_table

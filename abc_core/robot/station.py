@@ -29,8 +29,8 @@ class StationRobot:
         self.cameras = {role: camera_topic(role) for role in layout.CAMERA_ROLES}
         self.state_topics = (ARMS_STATE,) if ARMS_STATE in published else tuple(f"arm/{s}/state" for s in SIDES)
         self.pedal = PEDAL if PEDAL in published else None
-        self.leader_topics = (LEADER,) if LEADER in published else tuple(
-            t for t in (f"leader/{s}/joints" for s in SIDES) if t in published)
+        sides = tuple(f"leader/{s}/joints" for s in SIDES)
+        self.leader_topics = (LEADER,) if LEADER in published else sides if set(sides) <= published else ()
         self.topics = (*self.state_topics, *self.cameras.values(), *([self.pedal] if self.pedal else []),
                        *self.leader_topics, *extra)
         self.endpoint: Endpoint = station.client(client, self.topics)
@@ -59,8 +59,8 @@ class StationRobot:
                 "state": np.concatenate([np.asarray(latest[t].data, float) for t in self.state_topics])}
 
     def leader(self) -> np.ndarray:
-        """The leader arms' 14-D joints (a station without both leaders has none to give)."""
-        if len(self.leader_topics) not in (1, 2) or (len(self.leader_topics) == 1 and self.leader_topics[0] != LEADER):
+        """The leader arms' 14-D joints."""
+        if not self.leader_topics:
             raise StationFault("this station has no leader arms (a DAgger collection needs both)")
         self.endpoint.drain()
         return np.concatenate([np.asarray(self.endpoint.latest[t].data, float) for t in self.leader_topics])
