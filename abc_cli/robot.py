@@ -159,42 +159,65 @@ def run(station: str = typer.Option("sim", "--station", help="sim (the simulated
 
 
 @app.command("dagger")
-def dagger(policy: str | None = typer.Option(None, "--policy", help="ws://HOST:PORT of a policy server"),
+def dagger(station: str = typer.Option("sim", "--station", help="sim, or a station's YAML with leader arms and a "
+                                       "pedal"),
+           policy: str | None = typer.Option(None, "--policy", help="ws://HOST:PORT of a policy server"),
            checkpoint: str | None = typer.Option(None, "--checkpoint", help="or a checkpoint (id or folder) run here"),
            api_key: str | None = typer.Option(None, "--api-key", envvar="ABC_POLICY_API_KEY"),
-           task: str = typer.Option("bottles:bottles=1", "--task", help="the sim task"),
-           seed: int = typer.Option(40000, "--seed", help="the first scene's seed"),
+           task: str = typer.Option("bottles:bottles=1", "--task", help="the task (on a real station, with --prompt)"),
+           prompt: str | None = typer.Option(None, "--prompt", help="the instruction (default: the sim task's)"),
+           seed: int = typer.Option(40000, "--seed", help="sim: the first scene's seed"),
            episodes: int = typer.Option(1, "--episodes", "-n"),
-           seconds: float | None = typer.Option(None, "--seconds", help="cap on an episode (default: the task's)"),
-           leader: str = typer.Option("careful", "--leader", help="the sim expert's style, moving the leader arms"),
-           tty: str = typer.Option("/dev/tty", "--tty", help="the terminal whose keys are the pedal"),
+           seconds: float | None = typer.Option(None, "--seconds", help="cap on an episode (default: the sim "
+                                                "task's limit; 120 s on a real station)"),
+           leader: str = typer.Option("careful", "--leader", help="sim: the expert's style, moving the leader arms"),
+           tty: str = typer.Option("/dev/tty", "--tty", help="sim: the terminal whose keys are the pedal"),
            out: Path | None = typer.Option(None, "--out", help="default: the workspace's data/robot-dagger/<time>"),
            image_size: int = typer.Option(224, "--image-size"),
            deadline: float = typer.Option(1.0, "--deadline")) -> None:
-    """Collect DAgger episodes on the simulated station with the pedal on the keyboard: space starts an episode
-    and toggles between the policy and you (the leader arms, moved by the sim expert), m marks the intervention
-    as discarded, q ends the episode, e is the e-stop. Then train a round from them: abc dagger CHECKPOINT
-    --collected OUT."""
+    """Collect DAgger episodes with the pedal (on the sim station, keys on the terminal): space starts an episode
+    and toggles between the policy and you (the leader arms; on the sim station moved by the sim expert), m marks
+    the intervention as discarded, q ends the episode, e is the e-stop. Then train a round from them:
+    abc dagger CHECKPOINT --collected OUT."""
     from abc_cli.output import print_table
-    from abc_core.robot.collect import collect_on_sim_station
+    from abc_core.robot.collect import collect_episodes, collect_on_sim_station
     from abc_core.robot.deploy import DeployConfig
+    from abc_core.robot.nodes import StationSpec, launch
     from abc_core.robot.run import local_policy, remote_policy
-    from abc_core.sim.tasks import make_task, parse_task
+    from abc_core.robot.station import StationRobot
+    from abc_core.sim.tasks import TASKS, make_task, parse_task
 
     if (policy is None) == (checkpoint is None):
         fail("give one of --policy ws://HOST:PORT or --checkpoint ID")
     name, options = parse_task(task)
-    prompt = make_task(name, **options).prompt
+    prompt = prompt or (make_task(name, **options).prompt if name in TASKS else None)
+    if not prompt:
+        fail(f"--task {task}: not a sim task, so --prompt must say what to do")
     out = out or Workspace.from_env().create().data_dir / "robot-dagger" / datetime.now().strftime("%Y%m%d-%H%M%S")
     try:
         infer, _ = remote_policy(policy, prompt, api_key) if policy else local_policy(checkpoint_folder(checkpoint),
                                                                                     prompt)
     except Exception as e:
         fail(str(e))
-    done = collect_on_sim_station(
-        task, list(range(seed, seed + episodes)), infer, out, "dagger", image_size, seconds,
-        DeployConfig(deadline_s=deadline), leader, tty,
-        on_wait=lambda s: console.print(f"seed {s}: press space to start (q to stop collecting)"))
+    config = DeployConfig(deadline_s=deadline)
+    if station == "sim":
+        done = collect_on_sim_station(
+            task, list(range(seed, seed + episodes)), infer, out, image_size, seconds, config, leader, tty,
+            on_wait=lambda s: console.print(f"seed {s}: press space to start (q to stop collecting)"))
+    else:
+        try:
+            spec = StationSpec.from_yaml(Path(station))
+        except (OSError, ValueError) as e:
+            fail(f"--station {station}: {e}")
+        with launch(spec) as running:
+            robot = StationRobot(running)
+            robot.wait_ready()
+            stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+            done = collect_episodes(
+                robot, infer, out, [f"{stamp}-{i:03d}" for i in range(episodes)], name, prompt,
+                round((seconds or 120.0) * 30), config,
+                before=lambda label: console.print(f"{label}: set the scene, then press the pedal's toggle"),
+                extra=lambda label: {"station": spec.name})
     print_table(["episode", "stop", "steps", "intervention steps", "interventions", "discarded"],
                 [[c.folder.name, c.result.stop_reason, len(c.result.steps), c.intervention_steps,
                   len(c.interventions), len(c.discarded)] for c in done], f"collected in {out}")

@@ -229,9 +229,9 @@ def test_a_pedal_driven_dagger_collection_records_interventions_and_a_round_trai
         return infer(observation, prefix)
 
     out = workspace.data_dir / "collected"
-    (episode,) = collect_on_sim_station("bottles:bottles=1", [20003], operator_watching, out, "dagger",
-                                        image_size=64, max_seconds=30, tty=os.ttyname(slave),
-                                        config=DeployConfig(deadline_s=10.0), on_wait=lambda seed: press["key"](" "))
+    (episode,) = collect_on_sim_station("bottles:bottles=1", [20003], operator_watching, out, image_size=64,
+                                        max_seconds=30, tty=os.ttyname(slave), config=DeployConfig(deadline_s=10.0),
+                                        on_wait=lambda seed: press["key"](" "))
     os.close(master)
     os.close(slave)
     assert episode.result.stop_reason == "done"  # ended by the pedal

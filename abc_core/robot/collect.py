@@ -108,14 +108,32 @@ def collect_episode(robot: StationRobot, infer: Infer, out: Path, episode_id: st
     return Collected(folder, result, teleop, spans, discarded)
 
 
-def collect_on_sim_station(task_spec: str, seeds: list[int], infer: Infer, out: Path, episode_prefix: str,
-                           image_size: int = 224, max_seconds: float | None = None,
-                           config: DeployConfig = DeployConfig(), leader_style: str = "careful",
-                           tty: str = "/dev/tty", estop=lambda: False, on_wait=lambda seed: None,
-                           start_timeout_s: float = 600.0) -> list[Collected]:
+def collect_episodes(robot: StationRobot, infer: Infer, out: Path, labels: list[str], task: str, prompt: str,
+                     max_steps: int, config: DeployConfig = DeployConfig(), estop=lambda: False,
+                     before=lambda label: None, start_timeout_s: float = 600.0, extra=lambda label: {}
+                     ) -> list[Collected]:
+    """One collection episode per label (its id's suffix): `before(label)` sets the scene, then each starts on the
+    pedal's toggle; `end` before the start stops collecting."""
+    infer(robot.get_observation(), None)  # warm up
+    episodes = []
+    for label in labels:
+        before(label)
+        if not wait_for_start(robot, start_timeout_s):
+            break
+        episodes.append(collect_episode(robot, infer, out, f"dagger-{label}", task, prompt, max_steps, config,
+                                        estop=estop, extra=extra(label)))
+        if episodes[-1].result.stop_reason == "e-stop":
+            break
+    return episodes
+
+
+def collect_on_sim_station(task_spec: str, seeds: list[int], infer: Infer, out: Path, image_size: int = 224,
+                           max_seconds: float | None = None, config: DeployConfig = DeployConfig(),
+                           leader_style: str = "careful", tty: str = "/dev/tty", estop=lambda: False,
+                           on_wait=lambda seed: None, start_timeout_s: float = 600.0) -> list[Collected]:
     """Collection episodes on the simulated station: its leader arms moved by the sim expert in `leader_style`
-    once an intervention starts, the keyboard pedal on `tty`; each episode starts when the operator toggles
-    (`on_wait(seed)` is called while it waits) and ends with `end`, its time limit or the e-stop."""
+    once an intervention starts, the keyboard pedal on `tty`; one episode per seed, each started when the
+    operator toggles (`on_wait(seed)` is called while it waits)."""
     from abc_core.robot.nodes import launch
     from abc_core.robot.sim_nodes import sim_station
     from abc_core.robot.station import SimStationRobot
@@ -124,19 +142,15 @@ def collect_on_sim_station(task_spec: str, seeds: list[int], infer: Infer, out: 
     name, options = parse_task(task_spec)
     task = make_task(name, **options)
     limit = round(min(task.time_limit_s, max_seconds or float("inf")) * 30)
-    episodes = []
     with launch(sim_station(task_spec, seeds[0], image_size, leader=leader_style, pedal={"tty": tty})) as station:
         robot = SimStationRobot(station)
         robot.wait_ready()
-        infer(robot.get_observation(), None)  # warm up
-        for seed in seeds:
-            robot.reset(seed)
-            on_wait(seed)
-            if not wait_for_start(robot, start_timeout_s):
-                break
-            episodes.append(collect_episode(robot, infer, out, f"{episode_prefix}-seed{seed:05d}", name,
-                                            task.prompt, limit, config, estop=estop,
-                                            extra={"station": "sim", "task_spec": task_spec, "seed": seed}))
-            if episodes[-1].result.stop_reason == "e-stop":
-                break
-    return episodes
+
+        def before(label: str) -> None:
+            robot.reset(int(label.removeprefix("seed")))
+            on_wait(int(label.removeprefix("seed")))
+
+        return collect_episodes(robot, infer, out, [f"seed{s:05d}" for s in seeds], name, task.prompt, limit, config,
+                                estop, before, start_timeout_s,
+                                lambda label: {"station": "sim", "task_spec": task_spec,
+                                               "seed": int(label.removeprefix("seed"))})
