@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from abc_cli.output import console, fail, print_rows
-from abc_core.sim import EVAL_SEED
+from abc_core.sim import EVAL_SEED, STATION_BLOCK, STATION_SEED
 from abc_core.workspace import Workspace
 
 real_eval = typer.Typer(help="Real-robot trials: queue them, take the next, enter its rubric, list them.",
@@ -110,7 +110,8 @@ def run_next(station: str = typer.Option("sim", "--station", help="sim (the simu
                                                "(default: the checkpoint is loaded here)"),
              api_key: str | None = typer.Option(None, "--api-key", envvar="ABC_POLICY_API_KEY"),
              operator: str | None = typer.Option(None, "--operator", help="who ran and scores it"),
-             seed: int | None = typer.Option(None, "--seed", help="sim: the scene (default: 30000 + trial number)"),
+             seed: int | None = typer.Option(None, "--seed", help="sim: the scene (default: "
+                                             f"{STATION_SEED + STATION_BLOCK} + the trial's number)"),
              item: list[str] = typer.Option([], "--item", "-i", help='"ITEM=POINTS" once per item (default: asked '
                                             "for, one item at a time)"),
              image_size: int = typer.Option(224, "--image-size")) -> None:
@@ -139,7 +140,8 @@ def run_next(station: str = typer.Option("sim", "--station", help="sim (the simu
     except Exception as e:
         fail(f"trial {trial_id}: no policy for checkpoint {trial['checkpoint_id']}: {e}")
     tag = "trial-" + hashlib.sha1(trial_id.encode()).hexdigest()[:10]
-    (episode,) = run_sim_station(trial["task"], [30000 + trial["seed"] if seed is None else seed], infer,
+    scene = STATION_SEED + STATION_BLOCK + trial["seed"] if seed is None else seed
+    (episode,) = run_sim_station(trial["task"], [scene], infer,
                                  Workspace.from_env().data_dir / "real-eval", tag, image_size,
                                  trial["time_limit_s"], extra={"trial_id": trial_id})
     catalog.attach_rollout(trial_id, str(episode.folder))

@@ -11,6 +11,7 @@ from pathlib import Path
 import typer
 
 from abc_cli.output import console, fail
+from abc_core.sim import STATION_BLOCK, STATION_SEED
 from abc_core.workspace import Workspace
 
 app = typer.Typer(help="Run policies on a station (simulated or a YAM bimanual station).", no_args_is_help=True,
@@ -75,7 +76,7 @@ def run(station: str = typer.Option("sim", "--station", help="sim (the simulated
         task: str = typer.Option("bottles:bottles=1", "--task", help='the task, e.g. "bottles:bottles=1" (on a real '
                                  "station: its name, with --prompt)"),
         prompt: str | None = typer.Option(None, "--prompt", help="the instruction (default: the sim task's)"),
-        seed: int = typer.Option(20000, "--seed", help="sim: the first scene's seed"),
+        seed: int = typer.Option(STATION_SEED, "--seed", help="sim: the first scene's seed"),
         episodes: int = typer.Option(1, "--episodes", "-n"),
         seconds: float | None = typer.Option(None, "--seconds", help="cap on an episode (default: the sim task's "
                                              "limit; 60 s on a real station)"),
@@ -166,7 +167,7 @@ def dagger(station: str = typer.Option("sim", "--station", help="sim, or a stati
            api_key: str | None = typer.Option(None, "--api-key", envvar="ABC_POLICY_API_KEY"),
            task: str = typer.Option("bottles:bottles=1", "--task", help="the task (on a real station, with --prompt)"),
            prompt: str | None = typer.Option(None, "--prompt", help="the instruction (default: the sim task's)"),
-           seed: int = typer.Option(40000, "--seed", help="sim: the first scene's seed"),
+           seed: int = typer.Option(STATION_SEED + 2 * STATION_BLOCK, "--seed", help="sim: the first scene's seed"),
            episodes: int = typer.Option(1, "--episodes", "-n"),
            seconds: float | None = typer.Option(None, "--seconds", help="cap on an episode (default: the sim "
                                                 "task's limit; 120 s on a real station)"),
