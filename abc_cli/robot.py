@@ -10,7 +10,7 @@ from pathlib import Path
 
 import typer
 
-from abc_cli.output import console, fail
+from abc_cli.output import console, fail, print_table
 from abc_core.sim import STATION_BLOCK, STATION_SEED
 from abc_core.workspace import Workspace
 
@@ -67,15 +67,58 @@ def serve_policy(checkpoint: str = typer.Argument(..., help="a checkpoint id of 
         pass
 
 
+POLICY_OPT = typer.Option(None, "--policy", help="ws://HOST:PORT of a policy server")
+CHECKPOINT_OPT = typer.Option(None, "--checkpoint", help="or a checkpoint (id or folder) run here")
+API_KEY_OPT = typer.Option(None, "--api-key", envvar="ABC_POLICY_API_KEY")
+TASK_OPT = typer.Option("bottles:bottles=1", "--task", help='the task, e.g. "bottles:bottles=1" (on a real station: '
+                        "its name, with --prompt)")
+PROMPT_OPT = typer.Option(None, "--prompt", help="the instruction (default: the sim task's)")
+DEADLINE_OPT = typer.Option(1.0, "--deadline", help="seconds without an action before the policy counts as lost "
+                            "(the arms hold, then go home)")
+
+
+def _station(station: str):
+    """None for the simulated station, else the StationSpec of a YAML file."""
+    from abc_core.robot.nodes import StationSpec
+
+    if station == "sim":
+        return None
+    try:
+        return StationSpec.from_yaml(Path(station))
+    except (OSError, ValueError) as e:
+        fail(f"--station {station}: {e}")
+
+
+def _task_and_policy(task: str, prompt: str | None, policy: str | None, checkpoint: str | None,
+                     api_key: str | None, sim: bool):
+    """(task name, its category or None, the prompt, the policy as an Infer, its metadata)."""
+    from abc_core.robot.run import local_policy, remote_policy
+    from abc_core.sim.tasks import TASKS, parse_task
+
+    if (policy is None) == (checkpoint is None):
+        fail("give one of --policy ws://HOST:PORT or --checkpoint ID")
+    name, options = parse_task(task)
+    if sim and name not in TASKS:
+        fail(f"--task {task}: the sim station runs the sim tasks ({', '.join(TASKS)})")
+    sim_task = TASKS[name](**options) if name in TASKS else None
+    prompt = prompt or (sim_task.prompt if sim_task else None)
+    if not prompt:
+        fail(f"--task {task}: not a sim task, so --prompt must say what to do")
+    try:
+        infer, meta = (remote_policy(policy, prompt, api_key) if policy else
+                       local_policy(checkpoint_folder(checkpoint), prompt))
+    except Exception as e:
+        fail(str(e))
+    console.print(f"policy: {meta.get('checkpoint', policy)} ({meta.get('preset', '?')}, chunk "
+                  f"{meta.get('action_horizon')})")
+    return name, sim_task.category if sim_task else None, prompt, infer, meta
+
+
 @app.command("run")
 def run(station: str = typer.Option("sim", "--station", help="sim (the simulated station's nodes), or a station's "
                                     "YAML (docs/robot/yam_station.yaml; its devices need the robot extra)"),
-        policy: str | None = typer.Option(None, "--policy", help="ws://HOST:PORT of a policy server"),
-        checkpoint: str | None = typer.Option(None, "--checkpoint", help="or a checkpoint (id or folder) run here"),
-        api_key: str | None = typer.Option(None, "--api-key", envvar="ABC_POLICY_API_KEY"),
-        task: str = typer.Option("bottles:bottles=1", "--task", help='the task, e.g. "bottles:bottles=1" (on a real '
-                                 "station: its name, with --prompt)"),
-        prompt: str | None = typer.Option(None, "--prompt", help="the instruction (default: the sim task's)"),
+        policy: str | None = POLICY_OPT, checkpoint: str | None = CHECKPOINT_OPT, api_key: str | None = API_KEY_OPT,
+        task: str = TASK_OPT, prompt: str | None = PROMPT_OPT,
         seed: int = typer.Option(STATION_SEED, "--seed", help="sim: the first scene's seed"),
         episodes: int = typer.Option(1, "--episodes", "-n"),
         seconds: float | None = typer.Option(None, "--seconds", help="cap on an episode (default: the sim task's "
@@ -85,40 +128,17 @@ def run(station: str = typer.Option("sim", "--station", help="sim (the simulated
         dataset: str | None = typer.Option(None, "--dataset", help="ingest the episodes into this dataset after"),
         image_size: int = typer.Option(224, "--image-size", help="sim: the cameras' resolution"),
         horizon: int = typer.Option(8, "--horizon", help="new actions executed from each chunk"),
-        deadline: float = typer.Option(1.0, "--deadline", help="seconds without an action before the policy counts "
-                                       "as lost (the arms hold, then go home)")) -> None:
+        deadline: float = DEADLINE_OPT) -> None:
     """Deploy a policy on a station: asynchronous chunks at 30 Hz through the safety layer, every episode recorded.
     Ctrl-C is the e-stop (the arms hold), as is the pedal's e-stop button; a second Ctrl-C quits."""
     import signal
 
     from abc_core.robot.deploy import DeployConfig
-    from abc_core.robot.nodes import StationSpec
-    from abc_core.robot.run import local_policy, remote_policy, run_sim_station, run_station, summary
-    from abc_core.sim.tasks import TASKS, make_task, parse_task
+    from abc_core.robot.run import run_sim_station, run_station, summary
 
-    if (policy is None) == (checkpoint is None):
-        fail("give one of --policy ws://HOST:PORT or --checkpoint ID")
-    spec = None
-    if station != "sim":
-        try:
-            spec = StationSpec.from_yaml(Path(station))
-        except (OSError, ValueError) as e:
-            fail(f"--station {station}: {e}")
-    name, options = parse_task(task)
-    category = TASKS[name](**options).category if name in TASKS else None
-    prompt = prompt or (make_task(name, **options).prompt if name in TASKS else None)
-    if spec is None and name not in TASKS:
-        fail(f"--task {task}: the sim station runs the sim tasks ({', '.join(TASKS)})")
-    if not prompt:
-        fail(f"--task {task}: not a sim task, so --prompt must say what to do")
+    spec = _station(station)
+    name, category, prompt, infer, _ = _task_and_policy(task, prompt, policy, checkpoint, api_key, spec is None)
     out = out or Workspace.from_env().create().data_dir / "robot"
-    try:
-        infer, meta = (remote_policy(policy, prompt, api_key) if policy else
-                       local_policy(checkpoint_folder(checkpoint), prompt))
-    except Exception as e:
-        fail(str(e))
-    console.print(f"policy: {meta.get('checkpoint', policy)} ({meta.get('preset', '?')}, chunk "
-                  f"{meta.get('action_horizon')})")
     pressed = []
 
     def estop(signum, frame):
@@ -148,8 +168,6 @@ def run(station: str = typer.Option("sim", "--station", help="sim (the simulated
                          f"{s['latency_ms_p50']:.0f}", s["prefix_max"], s["clamped_steps"]])
     finally:
         signal.signal(signal.SIGINT, previous)
-    from abc_cli.output import print_table
-
     print_table(["episode", "score", "stop", "steps", "chunks", "latency ms (p50)", "prefix", "clamped"],
                 rows, f"{len(rows)} episode(s) on the {spec.name if spec else 'sim'} station, recorded in {out}")
     if dataset:
@@ -162,11 +180,8 @@ def run(station: str = typer.Option("sim", "--station", help="sim (the simulated
 @app.command("dagger")
 def dagger(station: str = typer.Option("sim", "--station", help="sim, or a station's YAML with leader arms and a "
                                        "pedal"),
-           policy: str | None = typer.Option(None, "--policy", help="ws://HOST:PORT of a policy server"),
-           checkpoint: str | None = typer.Option(None, "--checkpoint", help="or a checkpoint (id or folder) run here"),
-           api_key: str | None = typer.Option(None, "--api-key", envvar="ABC_POLICY_API_KEY"),
-           task: str = typer.Option("bottles:bottles=1", "--task", help="the task (on a real station, with --prompt)"),
-           prompt: str | None = typer.Option(None, "--prompt", help="the instruction (default: the sim task's)"),
+           policy: str | None = POLICY_OPT, checkpoint: str | None = CHECKPOINT_OPT,
+           api_key: str | None = API_KEY_OPT, task: str = TASK_OPT, prompt: str | None = PROMPT_OPT,
            seed: int = typer.Option(STATION_SEED + 2 * STATION_BLOCK, "--seed", help="sim: the first scene's seed"),
            episodes: int = typer.Option(1, "--episodes", "-n"),
            seconds: float | None = typer.Option(None, "--seconds", help="cap on an episode (default: the sim "
@@ -175,41 +190,25 @@ def dagger(station: str = typer.Option("sim", "--station", help="sim, or a stati
            tty: str = typer.Option("/dev/tty", "--tty", help="sim: the terminal whose keys are the pedal"),
            out: Path | None = typer.Option(None, "--out", help="default: the workspace's data/robot-dagger/<time>"),
            image_size: int = typer.Option(224, "--image-size"),
-           deadline: float = typer.Option(1.0, "--deadline")) -> None:
+           deadline: float = DEADLINE_OPT) -> None:
     """Collect DAgger episodes with the pedal (on the sim station, keys on the terminal): space starts an episode
     and toggles between the policy and you (the leader arms; on the sim station moved by the sim expert), m marks
     the intervention as discarded, q ends the episode, e is the e-stop. Then train a round from them:
     abc dagger CHECKPOINT --collected OUT."""
-    from abc_cli.output import print_table
     from abc_core.robot.collect import collect_episodes, collect_on_sim_station
     from abc_core.robot.deploy import DeployConfig
-    from abc_core.robot.nodes import StationSpec, launch
-    from abc_core.robot.run import local_policy, remote_policy
+    from abc_core.robot.nodes import launch
     from abc_core.robot.station import StationRobot
-    from abc_core.sim.tasks import TASKS, make_task, parse_task
 
-    if (policy is None) == (checkpoint is None):
-        fail("give one of --policy ws://HOST:PORT or --checkpoint ID")
-    name, options = parse_task(task)
-    prompt = prompt or (make_task(name, **options).prompt if name in TASKS else None)
-    if not prompt:
-        fail(f"--task {task}: not a sim task, so --prompt must say what to do")
+    spec = _station(station)
+    name, _, prompt, infer, _ = _task_and_policy(task, prompt, policy, checkpoint, api_key, spec is None)
     out = out or Workspace.from_env().create().data_dir / "robot-dagger" / datetime.now().strftime("%Y%m%d-%H%M%S")
-    try:
-        infer, _ = remote_policy(policy, prompt, api_key) if policy else local_policy(checkpoint_folder(checkpoint),
-                                                                                    prompt)
-    except Exception as e:
-        fail(str(e))
     config = DeployConfig(deadline_s=deadline)
-    if station == "sim":
+    if spec is None:
         done = collect_on_sim_station(
             task, list(range(seed, seed + episodes)), infer, out, image_size, seconds, config, leader, tty,
             on_wait=lambda s: console.print(f"seed {s}: press space to start (q to stop collecting)"))
     else:
-        try:
-            spec = StationSpec.from_yaml(Path(station))
-        except (OSError, ValueError) as e:
-            fail(f"--station {station}: {e}")
         with launch(spec) as running:
             robot = StationRobot(running)
             robot.wait_ready()
