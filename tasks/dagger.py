@@ -113,6 +113,12 @@ def collected_rollouts(folder: str) -> list[dict]:
     return found
 
 
+def discarded_spans(folder: Path) -> list[list[int]]:
+    """The interventions an operator marked as discarded while collecting on a station (`abc robot dagger`)."""
+    extra = json.loads((folder / "episode.json").read_text()).get("extra") or {}
+    return (extra.get("dagger") or {}).get("discarded", [])
+
+
 @task(name="dagger-mixture", cache_policy=NONE)
 def mixture_parts(dataset: str, parent: str, previous_where: str | None, previous_datasets: list[str] | None) -> dict:
     """80:10:10 windows: the data the parent checkpoint was trained on, drawn as its run drew it (or the train
@@ -133,9 +139,11 @@ def mixture_parts(dataset: str, parent: str, previous_where: str | None, previou
         previous_mixture = job.mixture or steps_by_part(previous)
     round_rows = catalog.select_episodes(datasets=[dataset])
     sources = catalog.episode_sources(dataset)
-    flags = {r["episode_id"]: np.load(source_path(sources[r["episode_id"]])[0] / "interventions.npy")
-             for r in round_rows}
-    parts, weights = round_parts(previous, [EpisodeRef(**r) for r in round_rows], flags, previous_mixture)
+    folders = {r["episode_id"]: source_path(sources[r["episode_id"]])[0] for r in round_rows}
+    flags = {e: np.load(folder / "interventions.npy") for e, folder in folders.items()}
+    discarded = {e: discarded_spans(folder) for e, folder in folders.items()}
+    parts, weights = round_parts(previous, [EpisodeRef(**r) for r in round_rows], flags, previous_mixture,
+                                 discarded)
     return {"train": [r.__dict__ for r in parts], "val": val, "weights": weights}
 
 

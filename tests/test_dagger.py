@@ -125,6 +125,10 @@ def test_the_round_mixture_is_80_10_10_within_2_percent(tmp_path):
     clipped, _ = round_parts([], kept, flags)
     assert sum(p.steps for p in clipped) == refs[1].num_steps - 5
     assert all(p.stop <= 10 or p.start >= 15 for p in clipped)
+    # an intervention the operator marked as discarded (and the steps around it) is drawn by neither part
+    first = refs[1].episode_id
+    dropped, _ = round_parts([], refs[1:2], flags, discarded={first: [[0, 9]]})
+    assert sum(p.steps for p in dropped) == refs[1].num_steps - 9 and all(p.start >= 9 for p in dropped)
 
 
 @pytest.mark.usefixtures("prefect_harness")

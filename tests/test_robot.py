@@ -203,8 +203,8 @@ def test_the_yam_station_config_parses_and_a_missing_driver_names_its_extra():
 @pytest.mark.usefixtures("prefect_harness")
 def test_a_pedal_driven_dagger_collection_records_interventions_and_a_round_trains_from_it(checkpoint, workspace):
     """On the sim station: the operator starts the episode with the pedal, takes over after two chunks (the sim
-    expert moves the leader arms), hands back after 2.5 s, and ends it two chunks later; the recording has the
-    intervention flagged, and a dagger round trains from it."""
+    expert moves the leader arms), hands back after 2.5 s, marks that intervention as discarded and ends the
+    episode; the recording has the intervention flagged, and a dagger round trains from it without it."""
     import pty
     import threading
 
@@ -224,6 +224,8 @@ def test_a_pedal_driven_dagger_collection_records_interventions_and_a_round_trai
         if calls["n"] == 3:  # the warm-up, then two chunks: take over, hand back 2.5 s later
             press["key"](" ")
             threading.Timer(2.5, lambda: (calls.update(handed_back=calls["n"]), press["key"](" "))).start()
+        elif calls["handed_back"] is not None and calls["n"] == calls["handed_back"] + 2:
+            press["key"]("m")  # the intervention was botched: discard it
         elif calls["handed_back"] is not None and calls["n"] == calls["handed_back"] + 3:
             press["key"]("q")  # two chunks after handing back: end the episode
         return infer(observation, prefix)
@@ -239,6 +241,7 @@ def test_a_pedal_driven_dagger_collection_records_interventions_and_a_round_trai
     assert len(episode.interventions) == 1 and 60 <= flags.sum() <= 90  # 2.5 s under the operator
     start, end = episode.interventions[0]
     assert flags[start:end].all() and not flags[:start].any() and not flags[end:].any()
+    assert episode.discarded == [[start, end]]  # kept in the recording, flagged
     commands = np.load(episode.folder / "actions.npy")
     assert np.abs(commands[end - 1] - commands[start]).max() > 0.02  # the leader arms moved the followers
 
@@ -250,4 +253,5 @@ def test_a_pedal_driven_dagger_collection_records_interventions_and_a_round_trai
                        previous_datasets=["collected-before"], collected=str(out),
                        train={"steps": 2, "batch_size": 2})
     assert row["episodes"] == 1 and row["intervention_steps"] == int(flags.sum())
+    assert "interventions" not in json.loads(row["mixture"])  # the discarded one is not trained on
     assert catalog.checkpoint(row["new_checkpoint"])["parent"] == "robot/step_1"
