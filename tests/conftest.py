@@ -48,6 +48,22 @@ def settle(task, station, seconds: float = 1.0, action=None) -> None:
         task.observe(station)
 
 
+def seeded_placement(task, station, where):
+    """`where(station)` after a reset to seed 3, checked to come out the same after a second reset to seed 3 and
+    otherwise after a reset to seed 4 (the station is left on seed 4). Returns the first reading."""
+    import numpy as np
+
+    from abc_core.sim.station import HOME
+
+    task.reset(station, seed=3, joints14=HOME)
+    first = where(station)
+    task.reset(station, seed=3, joints14=HOME)
+    assert np.allclose(first, where(station))
+    task.reset(station, seed=4, joints14=HOME)
+    assert not np.allclose(first, where(station))
+    return first
+
+
 def demonstrate_on(task, station, seed: int, style_name: str):
     """Reset `task` to `seed` and step its expert in `style_name` to the end, latching events as the env does; then
     let the scene settle for half a second. Returns (the subtask labels seen, steps taken, the driver)."""

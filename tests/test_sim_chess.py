@@ -3,7 +3,7 @@ let go of), its demonstrator in every style, and its demonstrations through the 
 
 import numpy as np
 import pytest
-from conftest import demonstrate_on, demos_through_prepare_data, settle
+from conftest import demonstrate_on, demos_through_prepare_data, seeded_placement, settle
 
 from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y
@@ -36,12 +36,7 @@ def test_the_variant_sets_up_the_back_rank_from_the_corners():
 
 def test_placement_is_seeded_and_the_pieces_stand_beside_the_board_at_rest(chess):
     task, station = chess
-    task.reset(station, seed=3, joints14=HOME)
-    first = bases(task, station)
-    task.reset(station, seed=3, joints14=HOME)
-    assert np.allclose(first, bases(task, station))
-    task.reset(station, seed=4, joints14=HOME)
-    assert not np.allclose(first, bases(task, station))
+    first = seeded_placement(task, station, lambda s: bases(task, s))
     task.reset(station, seed=3, joints14=HOME)
     settle(task, station)
     assert np.allclose(bases(task, station)[:, :2], first[:, :2], atol=0.002)  # nothing slid or fell

@@ -5,7 +5,7 @@ style, and its demonstrations through the data pipeline."""
 import mujoco
 import numpy as np
 import pytest
-from conftest import demonstrate_on, demos_through_prepare_data, settle
+from conftest import demonstrate_on, demos_through_prepare_data, seeded_placement, settle
 
 from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y
@@ -31,12 +31,7 @@ def thread(task, station, i: int, side: str, along: float, below: float = 0.0125
 
 def test_placement_is_seeded_upright_with_the_handle_turned_away(rack):
     task, station = rack
-    task.reset(station, seed=3, joints14=HOME)
-    first = task.mug(station, 0)[0]
-    task.reset(station, seed=3, joints14=HOME)
-    assert np.allclose(first, task.mug(station, 0)[0])
-    task.reset(station, seed=4, joints14=HOME)
-    assert not np.allclose(first, task.mug(station, 0)[0])
+    first = seeded_placement(task, station, lambda s: task.mug(s, 0)[0])
     task.reset(station, seed=3, joints14=HOME)
     settle(task, station)
     origin, rot = task.mug(station, 0)

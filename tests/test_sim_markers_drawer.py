@@ -5,7 +5,7 @@ drawer variant, and its demonstrations through the data pipeline."""
 import mujoco
 import numpy as np
 import pytest
-from conftest import demonstrate_on, demos_through_prepare_data, settle
+from conftest import demonstrate_on, demos_through_prepare_data, seeded_placement, settle
 
 from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y
@@ -47,12 +47,7 @@ def test_variants_name_the_drawer_in_the_prompt_and_check_their_options():
 
 def test_placement_is_seeded_at_rest_beside_the_shut_chest(drawer):
     task, station = drawer
-    task.reset(station, seed=3, joints14=HOME)
-    first = markers(task, station)
-    task.reset(station, seed=3, joints14=HOME)
-    assert np.allclose(first, markers(task, station))
-    task.reset(station, seed=4, joints14=HOME)
-    assert not np.allclose(first, markers(task, station))
+    first = seeded_placement(task, station, lambda s: markers(task, s))
     task.reset(station, seed=3, joints14=HOME)
     settle(task, station)
     now = markers(task, station)

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import demonstrate_on, settle
+from conftest import demonstrate_on, seeded_placement, settle
 
 from abc_core.sim.experts.base import HOME, Driver, style
 from abc_core.sim.experts.mugs import demonstrate
@@ -37,12 +37,7 @@ def test_scene_has_two_hollow_mugs_the_open_gripper_fits_round(mugs):
 
 def test_placement_is_seeded_and_the_mugs_rest_upside_down(mugs):
     task, station = mugs
-    task.reset(station, seed=3, joints14=HOME)
-    first = bottoms(station)
-    task.reset(station, seed=3, joints14=HOME)
-    assert np.allclose(first, bottoms(station))
-    task.reset(station, seed=4, joints14=HOME)
-    assert not np.allclose(first, bottoms(station))
+    first = seeded_placement(task, station, bottoms)
     assert first[0, 1] > CENTRE_Y > first[1, 1]  # one on each arm's side
     settle(task, station)
     for i in range(2):

@@ -5,7 +5,7 @@ the bowl), its demonstrator in every style, and its demonstrations through the d
 import mujoco
 import numpy as np
 import pytest
-from conftest import demonstrate_on, demos_through_prepare_data, settle
+from conftest import demonstrate_on, demos_through_prepare_data, seeded_placement, settle
 
 from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y
@@ -25,12 +25,7 @@ def beads(station):
 
 def test_placement_is_seeded_and_the_beads_settle_in_the_cup(pour):
     task, station = pour
-    task.reset(station, seed=3, joints14=HOME)
-    first = beads(station)
-    task.reset(station, seed=3, joints14=HOME)
-    assert np.allclose(first, beads(station))
-    task.reset(station, seed=4, joints14=HOME)
-    assert not np.allclose(first, beads(station))
+    seeded_placement(task, station, beads)
     sides = set()
     for seed in range(6):
         task.reset(station, seed=seed, joints14=HOME)

@@ -4,7 +4,7 @@ and for other words, and its demonstrations through the data pipeline."""
 
 import numpy as np
 import pytest
-from conftest import demonstrate_on, demos_through_prepare_data, settle
+from conftest import demonstrate_on, demos_through_prepare_data, seeded_placement, settle
 
 from abc_core.sim.env import make_env
 from abc_core.sim.experts.base import HOME
@@ -54,12 +54,7 @@ def test_letters_are_drawn_as_rectangles_covering_exactly_their_pixels():
 
 def test_placement_is_seeded_and_the_blocks_rest_face_up_apart(spell):
     task, station = spell
-    task.reset(station, seed=3, joints14=HOME)
-    first = np.array([task.block(station, i)[0] for i in range(5)])
-    task.reset(station, seed=3, joints14=HOME)
-    assert np.allclose(first, [task.block(station, i)[0] for i in range(5)])
-    task.reset(station, seed=4, joints14=HOME)
-    assert not np.allclose(first, [task.block(station, i)[0] for i in range(5)])
+    first = seeded_placement(task, station, lambda s: np.array([task.block(s, i)[0] for i in range(5)]))
     task.reset(station, seed=3, joints14=HOME)
     settle(task, station)
     for i in range(5):

@@ -4,7 +4,7 @@ the data pipeline."""
 
 import numpy as np
 import pytest
-from conftest import demonstrate_on, demos_through_prepare_data, settle
+from conftest import demonstrate_on, demos_through_prepare_data, seeded_placement, settle
 
 from abc_core.sim.experts.base import HOME
 from abc_core.sim.station import CENTRE_Y
@@ -24,12 +24,7 @@ def scraps(task, station):
 
 def test_placement_is_seeded_and_the_scraps_lie_flat_in_front_of_the_area(sweep):
     task, station = sweep
-    task.reset(station, seed=3, joints14=HOME)
-    first = scraps(task, station)
-    task.reset(station, seed=3, joints14=HOME)
-    assert np.allclose(first, scraps(task, station))
-    task.reset(station, seed=4, joints14=HOME)
-    assert not np.allclose(first, scraps(task, station))
+    first = seeded_placement(task, station, lambda s: scraps(task, s))
     task.reset(station, seed=3, joints14=HOME)
     settle(task, station)
     now = scraps(task, station)
