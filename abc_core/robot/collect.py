@@ -13,16 +13,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 
 from abc_core.dagger.intervention import InterventionStateMachine, Mode
 from abc_core.dagger.leader import LeaderMapping
-from abc_core.robot.deploy import DeployConfig, Deployment, DeployResult, Infer
+from abc_core.robot.deploy import DeployConfig, DeployResult, Infer
 from abc_core.robot.rate import Rate
-from abc_core.robot.recording import BackgroundRecorder
-from abc_core.robot.run import summary
-from abc_core.robot.safety import SafetyFilter, SafetyLimits
+from abc_core.robot.run import deploy_episode
+from abc_core.robot.safety import SafetyLimits
 from abc_core.robot.sim_nodes import DAGGER_MODE
 from abc_core.robot.station import StationRobot
 
@@ -61,19 +59,20 @@ def collect_episode(robot: StationRobot, infer: Infer, out: Path, episode_id: st
     seen = robot.presses()
     spans: list[list[int]] = []
     discarded: list[list[int]] = []
-    steps = [0]
+    calls = [0]  # the deployment loop asks once per control step
 
     def mode(name: str) -> None:
         robot.endpoint.publish(DAGGER_MODE, {"mode": name})
 
     def operator(observation: dict):
+        step, calls[0] = calls[0], calls[0] + 1
         now = robot.presses()
         if now["toggle"] > seen["toggle"]:
             seen["toggle"] = now["toggle"]
             machine.press()
             if machine.mode is Mode.TELEOP:
                 mapping.start(robot.leader(), observation["state"])
-                spans.append([steps[0], steps[0]])
+                spans.append([step, step])
             else:
                 mapping.stop()
             mode(machine.mode.value)
@@ -82,29 +81,24 @@ def collect_episode(robot: StationRobot, infer: Infer, out: Path, episode_id: st
             if spans and spans[-1] not in discarded:
                 discarded.append(spans[-1])
         if machine.mode is Mode.TELEOP:
-            spans[-1][1] = steps[0] + 1
+            spans[-1][1] = step + 1
             return mapping.step(robot.leader())
         return None
 
-    def record(step) -> None:
-        recorder.add(step.images, step.state, step.command, intervention=step.phase == "teleop", time_s=step.t)
-        steps[0] += 1
+    def teleop_steps(result: DeployResult) -> int:
+        return sum(s.phase == "teleop" for s in result.steps)
 
     mode("policy")
-    recorder = BackgroundRecorder(out, episode_id, task)
-    deployment = Deployment(robot, infer, SafetyFilter(limits or SafetyLimits.yam()), config)
     try:
-        result = deployment.run(max_steps, lambda: estop() or robot.presses()["estop"] > seen["estop"],
-                                lambda _: robot.presses()["end"] > seen["end"], record, teleop=operator)
-    except BaseException:
-        recorder.abort()
-        raise
+        folder, result = deploy_episode(
+            robot, infer, out, episode_id, task, prompt, max_steps, limits, config,
+            estop=lambda: estop() or robot.presses()["estop"] > seen["estop"],
+            done=lambda _: robot.presses()["end"] > seen["end"], extra=extra, teleop=operator,
+            more=lambda result: {"dagger": {"intervention_steps": teleop_steps(result), "interventions": spans,
+                                            "discarded": discarded}})
     finally:
         mode("policy")
-    teleop = sum(s.phase == "teleop" for s in result.steps)
-    folder = recorder.finish(prompt=prompt, collected_at=datetime.now(UTC), with_interventions=True, extra={
-        "deployment": summary(result) | (extra or {}),
-        "dagger": {"intervention_steps": teleop, "interventions": spans, "discarded": discarded}})
+    teleop = teleop_steps(result)
     return Collected(folder, result, teleop, spans, discarded)
 
 

@@ -64,18 +64,21 @@ def summary(result: DeployResult) -> dict:
 
 def deploy_episode(robot: Robot, infer: Infer, out: Path, episode_id: str, task: str, prompt: str, max_steps: int,
                    limits: SafetyLimits | None = None, config: DeployConfig = DeployConfig(), estop=lambda: False,
-                   done=None, operator_id: str | None = None, extra: dict | None = None) -> tuple[Path, DeployResult]:
-    """Run and record one episode; returns its folder and what happened."""
+                   done=None, operator_id: str | None = None, extra: dict | None = None, teleop=None,
+                   more=lambda result: {}) -> tuple[Path, DeployResult]:
+    """Run and record one episode; returns its folder and what happened. With `teleop` (DAgger, see
+    `Deployment.run`) the recording has its per-step intervention flags; `more(result)` adds metadata."""
     recorder = BackgroundRecorder(out, episode_id, task)
     deployment = Deployment(robot, infer, SafetyFilter(limits or SafetyLimits.yam()), config)
     try:
-        result = deployment.run(max_steps, estop, done,
-                                lambda s: recorder.add(s.images, s.state, s.command, time_s=s.t))
+        result = deployment.run(max_steps, estop, done, lambda s: recorder.add(
+            s.images, s.state, s.command, intervention=s.phase == "teleop", time_s=s.t), teleop)
     except BaseException:
         recorder.abort()
         raise
     folder = recorder.finish(prompt=prompt, operator_id=operator_id, collected_at=datetime.now(UTC),
-                             extra={"deployment": {**summary(result), **(extra or {})}})
+                             with_interventions=teleop is not None,
+                             extra={"deployment": {**summary(result), **(extra or {})}, **more(result)})
     return folder, result
 
 
