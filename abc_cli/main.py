@@ -250,23 +250,36 @@ def _mixture(text: str | None) -> dict[str, float] | None:
 def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="datasets to train on (default: all)"),
               where: str | None = typer.Option(None, "--where", help="SQL predicate over usable_episodes"),
               mixture: str | None = typer.Option(None, "--mixture", help='dataset weights, e.g. "a=0.8,b=0.2"'),
-              preset: str = typer.Option("tiny", "--preset", help="tiny, S, B, L or xL"),
+              model: str = typer.Option("dit", "--model", help="the policy family: dit (ABC-DiT) or vla (ABC-VLA)"),
+              preset: str = typer.Option("tiny", "--preset", help="ABC-DiT: tiny, S, B, L or xL; ABC-VLA: tiny or 4b"),
               backbone: str | None = typer.Option(None, "--backbone", help="vit or resnet (default: the preset's)"),
-              conditioning: str | None = typer.Option(None, "--conditioning",
-                                                      help="xattn, adaln or both (default: the preset's)"),
+              conditioning: str | None = typer.Option(
+                  None, "--conditioning", "--connector", help="ABC-DiT: xattn, adaln or both; ABC-VLA's connector: "
+                  "adaln, xattn or xattn-fast (default: the preset's)"),
               max_prefix: int = typer.Option(7, "--max-prefix", help="training-time RTC prefix 0..N"),
               vision_weights: str | None = typer.Option(None, "--vision-weights", help="DINOv3/CLIP weights file"),
               text_weights: str | None = typer.Option(None, "--text-weights", help="CLIP folder (HF layout)"),
+              vlm_weights: str | None = typer.Option(None, "--vlm-weights", help="ABC-VLA: a local Gemma 3 folder "
+                                                     "(Hugging Face layout: config, safetensors, tokenizer)"),
               nproc: int = typer.Option(1, "--nproc", help="DDP processes (torchrun)"),
               run_name: str | None = typer.Option(None, "--run-name", help="default: derived from the parameters"),
               data_of: str | None = typer.Option(None, "--data-of", help="train on exactly what this run selected "
                                                  "(as it was, whatever was edited since)"),
               train: TrainConfig = TrainConfig()) -> None:
-    """Pretrain ABC-DiT on catalog episodes (the `pretrain` flow); a rerun with the same parameters resumes."""
+    """Pretrain ABC-DiT or ABC-VLA on catalog episodes (the `pretrain` flow); a rerun with the same parameters
+    resumes."""
+    from abc_core.models.policy import FAMILIES
     from abc_core.models.policy import preset as model_preset
+    from abc_core.models.vla import read_vlm_config
 
+    if model not in FAMILIES:
+        fail(f"--model {model}: expected one of {', '.join(FAMILIES)}")
+    if model == "vla" and not preset.startswith("vla-"):
+        preset = f"vla-{preset}"
     weights = _mixture(mixture)
-    try:  # a bad preset or conditioning is refused here, before a flow run starts
+    try:  # a bad preset, conditioning or VLM folder is refused here, before a flow run starts
+        if vlm_weights:
+            read_vlm_config(vlm_weights)
         model_preset(preset, backbone, max_prefix=max_prefix, conditioning=conditioning)
     except ValueError as e:
         fail(str(e))
@@ -274,7 +287,8 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
 
     try:
         summary = pretrain(dataset or None, where, weights, preset, backbone, conditioning, max_prefix,
-                           vision_weights, text_weights, nproc, run_name, train=train, data_of=data_of)
+                           vision_weights, text_weights, nproc, run_name, train=train, data_of=data_of,
+                           vlm_weights=vlm_weights)
     except ValueError as e:
         fail(str(e))
     console.print(summary)

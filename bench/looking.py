@@ -47,7 +47,7 @@ def expert_arm(seed: int, steps: int = 60) -> str:
 @torch.no_grad()
 def first_chunk_arms(loaded, views: dict[str, np.ndarray], state: np.ndarray, prompt: str, draws: int) -> str:
     policy, norm = loaded.policy, loaded.norm
-    size = policy.config.vision.image_size
+    size = policy.config.image_size
     images = np.stack([cv2.resize(views[r], (size, size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
                        for r in layout.CAMERA_ROLES])
     images = torch.from_numpy(images[None]).repeat(draws, 1, 1, 1, 1)

@@ -69,7 +69,7 @@ def training_rate(refs, norm, workers: int, steps: int, trunk_dtype: torch.dtype
     policy = ABCPolicy(tiny())
     policy.vision.trunk_dtype = trunk_dtype
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=0.01)
-    data = ChunkDataset(refs, norm, DataConfig(image_size=policy.config.vision.image_size))
+    data = ChunkDataset(refs, norm, DataConfig(image_size=policy.config.image_size))
     sampler = torch.utils.data.RandomSampler(data, replacement=True, num_samples=10**6,
                                              generator=torch.Generator().manual_seed(0))
     batches = iter(make_loader(data, batch_size=8, sampler=sampler, workers=workers))
@@ -137,7 +137,7 @@ def flops(name: str) -> dict[str, float]:
     """Training TFLOPs per sample (3 × forward) for the backbone on three 224 px views and for the rest."""
     with torch.device("meta"):
         policy = ABCPolicy(sized(name))
-        size = policy.config.vision.image_size
+        size = policy.config.image_size
         images = torch.zeros(1, 3, 3, size, size)
         batch = {"images": images, "state": torch.zeros(1, 14), "actions": torch.zeros(1, policy.config.chunk, 14),
                  "action_is_pad": torch.zeros(1, policy.config.chunk, dtype=torch.bool), "prompt": ["a prompt"],

@@ -415,12 +415,13 @@ class Catalog(Taxonomy, Editing):
                             [[run_id, step, k, float(v)] for k, v in metrics.items()])
 
     def record_checkpoint(self, checkpoint_id: str, run_id: str, step: int, preset: str, conditioning: str,
-                          path: str, parent: str | None, mixture: dict | None, metrics: dict) -> None:
+                          path: str, parent: str | None, mixture: dict | None, metrics: dict,
+                          family: str = "dit") -> None:
         with self.writer() as con:
             con.execute("INSERT OR REPLACE INTO checkpoints (checkpoint_id, run_id, parent, step, preset, conditioning,"
-                        " mixture, metrics, path) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        " mixture, metrics, path, family) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                         [checkpoint_id, run_id, parent, step, preset, conditioning, json.dumps(mixture),
-                         json.dumps(metrics), path])
+                         json.dumps(metrics), path, family])
 
     def prune_checkpoint(self, checkpoint_id: str) -> None:
         with self.writer() as con:

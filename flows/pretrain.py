@@ -1,5 +1,5 @@
 """pretrain: select episodes from the catalog (SQL and/or datasets, optionally a weighted mixture), train
-ABC-DiT from scratch or from pretrained encoders, register its checkpoints. Reruns with the same parameters
+ABC-DiT or ABC-VLA from scratch or from pretrained encoders, register its checkpoints. Reruns with the same parameters
 resume the same run."""
 
 from __future__ import annotations
@@ -16,8 +16,10 @@ def pretrain(datasets: list[str] | None = None, where: str | None = None, mixtur
              preset: str = "tiny", backbone: str | None = None, conditioning: str | None = None, max_prefix: int = 7,
              vision_weights: str | None = None, text_weights: str | None = None, nproc: int = 1,
              run_name: str | None = None, train: TrainConfig = TrainConfig(), policy: dict | None = None,
-             data_of: str | None = None) -> dict:
-    """`backbone`: vit or resnet, `conditioning`: xattn, adaln or both (none: the preset's); `train`: the training
+             data_of: str | None = None, vlm_weights: str | None = None) -> dict:
+    """`preset`: ABC-DiT's (tiny, S, B, L, xL) or ABC-VLA's (vla-tiny, vla-4b, with `vlm_weights`, a local Gemma 3
+    folder); `backbone`: vit or resnet, `conditioning`: xattn, adaln or both, ABC-VLA's connector: adaln, xattn or
+    xattn-fast (none: the preset's); `train`: the training
     settings (a partial dict is filled from the pretraining recipe); `policy`: other fields of the preset's
     PolicyConfig, e.g. {"time_alpha": 1.5} (a field also given as an argument, such as conditioning, is taken from
     `policy`); `data_of`: a run whose selection (episode windows, prompts, subtasks, as recorded when it started) is
@@ -26,6 +28,7 @@ def pretrain(datasets: list[str] | None = None, where: str | None = None, mixtur
         raise ValueError("data_of replaces the selection: give it without where, datasets or mixture")
     policy = model_preset(preset, backbone, **{"conditioning": conditioning, "max_prefix": max_prefix,
                                                "vision_weights": vision_weights, "text_weights": text_weights,
+                                               "vlm_weights": vlm_weights,
                                                **(policy or {})})
     selection = {"where": where, "datasets": datasets} | ({"data_of": data_of} if data_of else {})
     run_id = run_name or run_id_for("pretrain", preset, policy.conditioning, {

@@ -53,7 +53,7 @@ def sample_chunk(policy: ABCPolicy, norm: NormStats, observation: dict, prompt: 
     """One normalized action chunk (chunk, 14) for an observation ({"images": {role: (H, W, 3) uint8}, "state":
     (14,)}): the cameras encoded once, then `steps` Euler steps with `pinned` (d, 14), normalized actions already
     being executed, held as the chunk's first d (inference-time RTC)."""
-    size = policy.config.vision.image_size
+    size = policy.config.image_size
     views = []
     for role in layout.CAMERA_ROLES:
         image = observation["images"][role]

@@ -39,17 +39,19 @@ class DiTBlock(nn.Module):
         nn.init.zeros_(self.ada.weight)  # every block starts as the identity
         nn.init.zeros_(self.ada.bias)
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor, memory: torch.Tensor | None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, c: torch.Tensor, memory: torch.Tensor | None,
+                memory_mask: torch.Tensor | None = None) -> torch.Tensor:
         m = self.ada(F.silu(c)).chunk(9 if self.cross else 6, dim=-1)
         x = x + m[2] * self.attn(modulate(self.norm1(x), m[0], m[1]))
         if self.cross:
-            x = x + m[5] * self.cross_attn(modulate(self.norm_cross(x), m[3], m[4]), memory)
+            x = x + m[5] * self.cross_attn(modulate(self.norm_cross(x), m[3], m[4]), memory, memory_mask)
         return x + m[-1] * self.mlp(modulate(self.norm2(x), m[-3], m[-2]))
 
 
 class ActionHead(nn.Module):
     """Predicts the flow velocity u = ε − a for a noisy chunk x_t (B, T, action_dim) at per-token times t (B, T),
-    given the conditioning vector (B, width) and, for `xattn`, the visual memory (B, M, width)."""
+    given the conditioning vector (B, width) and, for `xattn`, the visual memory (B, M, width) with its mask of real
+    tokens (B, M) where some are padding."""
 
     def __init__(self, config: HeadConfig, action_dim: int, chunk: int, cross: bool):
         super().__init__()
@@ -66,11 +68,15 @@ class ActionHead(nn.Module):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
 
+    def conditioning(self, cond: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """(B, T, width): each token's AdaLN conditioning, from the vector and the token's flow time."""
+        return cond[:, None, :] + self.time(t)
+
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor,
-                memory: torch.Tensor | None = None) -> torch.Tensor:
+                memory: torch.Tensor | None = None, memory_mask: torch.Tensor | None = None) -> torch.Tensor:
         x = self.action_in(x_t) + self.position[:, : x_t.shape[1]]
-        c = cond[:, None, :] + self.time(t)  # (B, T, width): one conditioning per token
+        c = self.conditioning(cond, t)
         for block in self.blocks:
-            x = block(x, c, memory)
+            x = block(x, c, memory, memory_mask)
         shift, scale = self.ada_out(F.silu(c)).chunk(2, dim=-1)
         return self.action_out(modulate(self.norm_out(x), shift, scale))

@@ -31,7 +31,8 @@ class Attention(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """Queries from `x`, keys and values from `memory` (of width `memory_dim`)."""
+    """Queries from `x`, keys and values from `memory` (of width `memory_dim`), its padding left out where a mask
+    (B, M) of real tokens is given."""
 
     def __init__(self, dim: int, heads: int, memory_dim: int | None = None):
         super().__init__()
@@ -40,12 +41,12 @@ class CrossAttention(nn.Module):
         self.kv = nn.Linear(memory_dim or dim, 2 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, memory: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         b, n, d = x.shape
         h = self.heads
         q = self.q(x).view(b, n, h, d // h).transpose(1, 2)
         k, v = self.kv(memory).view(b, memory.shape[1], 2, h, d // h).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(q, k, v)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=None if mask is None else mask[:, None, None, :])
         return self.proj(out.transpose(1, 2).reshape(b, n, d))
 
 

@@ -7,7 +7,10 @@ to t − Δ is x ← x − Δ·u."""
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
@@ -20,16 +23,27 @@ from abc_core.models.resnet import RESNET_PRESETS, ResNet, ResNetConfig
 from abc_core.models.text import BuiltinText
 from abc_core.models.vit import VIT_PRESETS, ViT, ViTConfig
 
+if TYPE_CHECKING:
+    from abc_core.models.vla import VLAConfig
+
 #: how the images reach the head: "xattn", pooled tokens its blocks cross-attend to; "adaln", camera summaries in
 #: its AdaLN conditioning vector only; "both"
 CONDITIONINGS = ("xattn", "adaln", "both")
 BACKBONES = {"vit": ViTConfig, "resnet": ResNetConfig}
 
 
+#: the policy families: ABC-DiT (abc_core.models.policy) and ABC-VLA (abc_core.models.vla)
+FAMILIES = ("dit", "vla")
+VLA_CONNECTORS = ("adaln", "xattn", "xattn-fast")
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     preset: str = "tiny"
-    conditioning: str = "xattn"  #: one of CONDITIONINGS
+    #: ABC-DiT: one of CONDITIONINGS; ABC-VLA: its connector, one of VLA_CONNECTORS
+    conditioning: str = "xattn"
+    family: str = "dit"  #: one of FAMILIES
+    vla: VLAConfig | None = None  #: ABC-VLA's VLM and connector settings (family vla); the vision field is unused
     vision: ViTConfig | ResNetConfig = field(default_factory=lambda: VIT_PRESETS["tiny"])
     head: HeadConfig = field(default_factory=lambda: HeadConfig(128, 4, 4))
     text_dim: int = 512
@@ -65,8 +79,18 @@ class PolicyConfig:
     text_dims: tuple[int, int, int, int] | None = None  #: CLIP text (vocab, width, depth, context), once loaded
 
     def __post_init__(self):
-        if self.conditioning not in CONDITIONINGS:
-            raise ValueError(f"conditioning {self.conditioning!r}: expected one of {', '.join(CONDITIONINGS)}")
+        if self.family not in FAMILIES:
+            raise ValueError(f"model family {self.family!r}: expected one of {', '.join(FAMILIES)}")
+        if (self.family == "vla") != (self.vla is not None):
+            raise ValueError("an ABC-VLA config (family vla) needs its vla settings, and only it has them")
+        allowed = VLA_CONNECTORS if self.family == "vla" else CONDITIONINGS
+        if self.conditioning not in allowed:
+            raise ValueError(f"{'connector' if self.family == 'vla' else 'conditioning'} {self.conditioning!r}: "
+                             f"expected one of {', '.join(allowed)}")
+        if self.family == "vla" and (self.aux_action_weight or self.aux_state_weight or self.vision_weights
+                                     or self.text_weights):
+            raise ValueError("ABC-VLA has no auxiliary losses and no separate vision or text weights (its VLM "
+                             "folder is vla.vlm_weights)")
         if not 0 <= self.max_prefix < self.chunk:
             raise ValueError(f"max_prefix {self.max_prefix}: expected 0..{self.chunk - 1}")
         if self.time_alpha <= 0:
@@ -85,6 +109,11 @@ class PolicyConfig:
             raise ValueError(f"vision_weights {self.vision_weights}: pretrained weights are for a ViT backbone, "
                              f"not {self.vision.kind}")
 
+    @property
+    def image_size(self) -> int:
+        """The square size every camera image is given to the policy at."""
+        return self.vla.image_size if self.vla is not None else self.vision.image_size
+
     def to_json(self) -> dict:
         return asdict(self)
 
@@ -93,7 +122,13 @@ class PolicyConfig:
         vision = {k: tuple(v) if isinstance(v, list) else v for k, v in d["vision"].items()}  # JSON has no tuples
         dims = tuple(d["text_dims"]) if d.get("text_dims") else None
         backbone = BACKBONES[vision.get("kind", "vit")]  # checkpoints from before the ResNet have ViTs
-        return cls(**{**d, "vision": backbone(**vision), "head": HeadConfig(**d["head"]), "text_dims": dims})
+        vla = None
+        if d.get("vla"):
+            from abc_core.models.vla import VLAConfig
+
+            vla = VLAConfig(**d["vla"])
+        return cls(**{**d, "vision": backbone(**vision), "head": HeadConfig(**d["head"]), "text_dims": dims,
+                      "vla": vla})
 
 
 #: Action-head sizes; with the ViT-B backbone these are the paper's S, B, L and xL (see README: model sizes).
@@ -117,12 +152,24 @@ DEFAULT_BACKBONE = {"tiny": "resnet"}  #: presets not named here default to the 
 TINY_RECIPE = {"time_alpha": 3.0, "conditioning": "adaln", "aux_state_weight": 1.0}
 
 
+#: ABC-VLA's presets (abc_core.models.vla.VLA_PRESETS): a narrow VLM for tests and CPUs, and the paper's 4B
+VLA_PRESETS = ("vla-tiny", "vla-4b")
+
+
 def preset(name: str, backbone: str | None = None, **overrides) -> PolicyConfig:
     """The `name` preset with a `backbone` (vit or resnet; None: the preset's default); `overrides` are fields of
     its PolicyConfig, where a dict under "vision" changes fields of the backbone's config and None keeps the
-    preset's value."""
+    preset's value. An ABC-VLA preset (VLA_PRESETS) takes `vlm_weights` (a local folder) and no backbone."""
+    if name in VLA_PRESETS:
+        from abc_core.models.vla import vla_preset
+
+        if backbone:
+            raise ValueError(f"--backbone {backbone}: ABC-VLA's vision encoder is its VLM's SigLIP")
+        return vla_preset(name, **overrides)
+    if overrides.pop("vlm_weights", None):
+        raise ValueError(f"--vlm-weights is ABC-VLA's; preset {name!r} is ABC-DiT's")
     if name not in HEAD_PRESETS:
-        raise ValueError(f"unknown model preset {name!r}; available: {', '.join(HEAD_PRESETS)}")
+        raise ValueError(f"unknown model preset {name!r}; available: {', '.join([*HEAD_PRESETS, *VLA_PRESETS])}")
     backbone = backbone or DEFAULT_BACKBONE.get(name, "vit")
     if backbone not in VISION_PRESETS:
         raise ValueError(f"unknown backbone {backbone!r}; available: {', '.join(VISION_PRESETS)}")
@@ -164,6 +211,15 @@ class Conditioning:
     memory: torch.Tensor | None  # (B, M, width) for xattn
     images: torch.Tensor | None = None  # (B, cameras · summary width): the vision encoder's per-camera summaries
     environment: torch.Tensor | None = None  # (B, environment_dim): the state estimated from them (normalized)
+    memory_mask: torch.Tensor | None = None  # (B, M) bool: which memory tokens are real (None: all)
+    extra: torch.Tensor | None = None  # what a family's training loss needs from the encoder pass (ABC-VLA: FAST)
+
+    def repeat(self, k: int) -> Conditioning:
+        """Each row k times over (a sample's k flow draws share one encoding): what the head reads."""
+        def rows(x):
+            return None if x is None else x.repeat_interleave(k, 0)
+
+        return Conditioning(rows(self.vector), rows(self.memory), memory_mask=rows(self.memory_mask))
 
 
 def compose_prompt(prompt: str, operator: str = "", subtask: str = "") -> str:
@@ -194,7 +250,118 @@ class Draws:
         return Draws(*(getattr(self, f)[start:stop] for f in self.__dataclass_fields__))
 
 
-class ABCPolicy(nn.Module):
+class FlowPolicy(nn.Module):
+    """What both policy families share: an observation is encoded once (`encode`, the family's own) into a
+    `Conditioning`, and the action head is trained on it by flow matching with training-time RTC and sampled from
+    it by Euler steps."""
+
+    config: PolicyConfig
+    head: ActionHead
+
+    def encode(self, images: torch.Tensor, state: torch.Tensor, prompts: list[str],
+               drop_proprio: torch.Tensor | None = None, true_environment: torch.Tensor | None = None
+               ) -> Conditioning:
+        raise NotImplementedError
+
+    def condition_batch(self, batch: dict, prompts: list[str], draws: Draws
+                        ) -> tuple[Conditioning, torch.Tensor | None]:
+        """A training batch's conditioning, and the family's weighted auxiliary loss on it (None: none)."""
+        raise NotImplementedError
+
+    def prompt_encoder_trainable(self, trainable: bool) -> None:
+        """Train the prompt encoder, or keep it as it starts (where the family has a separate one)."""
+
+    def write_files(self, folder: Path, vocabulary_from: Path | None = None) -> None:
+        """Files a checkpoint folder needs besides the weights (tokenizers)."""
+
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cond: Conditioning) -> torch.Tensor:
+        return self.head(x_t, t, cond.vector, cond.memory, cond.memory_mask)
+
+    # -- training -----------------------------------------------------------------------------------------------
+    def draw(self, batch_size: int, generator: torch.Generator | None = None) -> Draws:
+        """The random choices of one training batch. A function of the generator alone, so DDP ranks can each
+        take their rows of one global draw, and a resumed run draws what the uninterrupted one would have."""
+        c, b = self.config, batch_size
+        k, shape = c.flow_draws, (batch_size, c.flow_draws, c.chunk, c.action_dim)
+        # Beta(α, 1) by its inverse CDF: near t = 1 the chunk can only come from the observation, so more draws
+        # there teach the conditioning sooner
+        t = torch.rand(b, k, generator=generator) ** (1 / c.time_alpha)
+        return Draws(noise=torch.randn(shape, generator=generator), t=t,
+                     prefix_len=torch.randint(0, c.max_prefix + 1, (b, k), generator=generator),
+                     jitter=c.prefix_noise * torch.randn(shape, generator=generator),
+                     drop_proprio=torch.rand(b, generator=generator) < c.p_drop_proprio,
+                     operator=torch.rand(b, generator=generator) < c.p_operator,
+                     subtask=torch.rand(b, generator=generator) < c.p_subtask,
+                     true_environment=torch.rand(b, generator=generator) < c.p_true_environment
+                     if c.environment_input else torch.zeros(b, dtype=torch.bool))
+
+    def flow_inputs(self, actions: torch.Tensor, draws: Draws) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                                                          torch.Tensor]:
+        """(x_t, per-token t, target u = ε − a, in-prefix mask) for clean chunks `actions` (B, T, A), with B·k rows:
+        sample i's k draws are rows i·k .. i·k + k − 1. The first d actions of a draw are given clean (t = 0, plus
+        the small jitter), the rest at that draw's t."""
+        k, horizon = draws.t.shape[1], actions.shape[1]
+        device = actions.device
+        actions = actions.repeat_interleave(k, 0)
+        noise = draws.noise[:, :, :horizon].flatten(0, 1).to(device)
+        jitter = draws.jitter[:, :, :horizon].flatten(0, 1).to(device)
+        in_prefix = torch.arange(horizon, device=device)[None] < draws.prefix_len.flatten().to(device)[:, None]
+        t_tok = torch.where(in_prefix, 0.0, draws.t.flatten().to(device)[:, None].expand(len(actions), horizon))
+        x_t = (1 - t_tok[..., None]) * actions + t_tok[..., None] * noise
+        x_t = torch.where(in_prefix[..., None], actions + jitter, x_t)
+        return x_t, t_tok, noise - actions, in_prefix
+
+    def forward(self, batch: dict, draws: Draws) -> torch.Tensor:
+        """The training loss (what DistributedDataParallel wraps)."""
+        return self.loss(batch, draws)
+
+    def loss(self, batch: dict, draws: Draws | None = None) -> torch.Tensor:
+        """Flow-matching loss with training-time RTC on a batch from `ChunkDataset`: the squared error of the
+        predicted velocity on each draw's postfix (inside the episode), averaged per draw, then over draws and
+        samples (so equal DDP shards average to the global batch's loss). The observation is encoded once for
+        its k draws: the head sees k noisy chunks per encoder pass, where the encoder is most of the cost."""
+        actions = batch["actions"]
+        draws = draws or self.draw(len(actions))
+        prompts = [compose_prompt(p, o if op else "", s if sub else "")
+                   for p, o, s, op, sub in zip(batch["prompt"], batch["operator_id"], batch["subtask"],
+                                               draws.operator.tolist(), draws.subtask.tolist(), strict=True)]
+        cond, aux = self.condition_batch(batch, prompts, draws)
+        x_t, t_tok, target, in_prefix = self.flow_inputs(actions, draws)
+        k = draws.t.shape[1]
+        if k > 1:
+            cond = cond.repeat(k)
+        error = F.mse_loss(self.velocity(x_t, t_tok, cond), target, reduction="none").mean(-1)
+        weight = (~in_prefix & ~batch["action_is_pad"].to(actions.device).repeat_interleave(k, 0)).float()
+        loss = ((error * weight).sum(1) / weight.sum(1).clamp(min=1.0)).mean()
+        return loss if aux is None else loss + aux
+
+    # -- inference ----------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample(self, cond: Conditioning, prefix: torch.Tensor | None = None, steps: int = 10,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """A normalized action chunk (B, chunk, action_dim) by `steps` Euler steps from noise; `prefix`
+        (B, d, action_dim), the actions already executed, is pinned after every step (inference-time RTC)."""
+        c = self.config
+        b = cond.vector.shape[0]
+        device = cond.vector.device
+        x = torch.randn(b, c.chunk, c.action_dim, generator=generator).to(device)
+        d = 0 if prefix is None else prefix.shape[1]
+        in_prefix = torch.arange(c.chunk, device=device)[None].expand(b, -1) < d
+        for i in range(steps):
+            t = 1.0 - i / steps
+            if d:
+                x[:, :d] = prefix
+            t_tok = torch.where(in_prefix, torch.zeros(b, c.chunk, device=device),
+                                torch.full((b, c.chunk), t, device=device))
+            x = x - (1.0 / steps) * self.velocity(x, t_tok, cond)
+        if d:
+            x[:, :d] = prefix
+        return x
+
+
+
+
+class ABCPolicy(FlowPolicy):
     def __init__(self, config: PolicyConfig, vision: nn.Module | None = None, text: nn.Module | None = None):
         super().__init__()
         c = self.config = config
@@ -274,69 +441,22 @@ class ABCPolicy(nn.Module):
             parts = [summaries.flatten(1), *parts]
         return Conditioning(self.cond(torch.cat(parts, dim=-1)), memory, flat, estimate)
 
-    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cond: Conditioning) -> torch.Tensor:
-        return self.head(x_t, t, cond.vector, cond.memory)
-
-    # -- training -----------------------------------------------------------------------------------------------
-    def draw(self, batch_size: int, generator: torch.Generator | None = None) -> Draws:
-        """The random choices of one training batch. A function of the generator alone, so DDP ranks can each
-        take their rows of one global draw, and a resumed run draws what the uninterrupted one would have."""
-        c, b = self.config, batch_size
-        k, shape = c.flow_draws, (batch_size, c.flow_draws, c.chunk, c.action_dim)
-        # Beta(α, 1) by its inverse CDF: near t = 1 the chunk can only come from the observation, so more draws
-        # there teach the conditioning sooner
-        t = torch.rand(b, k, generator=generator) ** (1 / c.time_alpha)
-        return Draws(noise=torch.randn(shape, generator=generator), t=t,
-                     prefix_len=torch.randint(0, c.max_prefix + 1, (b, k), generator=generator),
-                     jitter=c.prefix_noise * torch.randn(shape, generator=generator),
-                     drop_proprio=torch.rand(b, generator=generator) < c.p_drop_proprio,
-                     operator=torch.rand(b, generator=generator) < c.p_operator,
-                     subtask=torch.rand(b, generator=generator) < c.p_subtask,
-                     true_environment=torch.rand(b, generator=generator) < c.p_true_environment
-                     if c.environment_input else torch.zeros(b, dtype=torch.bool))
-
-    def flow_inputs(self, actions: torch.Tensor, draws: Draws) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
-                                                                          torch.Tensor]:
-        """(x_t, per-token t, target u = ε − a, in-prefix mask) for clean chunks `actions` (B, T, A), with B·k rows:
-        sample i's k draws are rows i·k .. i·k + k − 1. The first d actions of a draw are given clean (t = 0, plus
-        the small jitter), the rest at that draw's t."""
-        k, horizon = draws.t.shape[1], actions.shape[1]
-        device = actions.device
-        actions = actions.repeat_interleave(k, 0)
-        noise = draws.noise[:, :, :horizon].flatten(0, 1).to(device)
-        jitter = draws.jitter[:, :, :horizon].flatten(0, 1).to(device)
-        in_prefix = torch.arange(horizon, device=device)[None] < draws.prefix_len.flatten().to(device)[:, None]
-        t_tok = torch.where(in_prefix, 0.0, draws.t.flatten().to(device)[:, None].expand(len(actions), horizon))
-        x_t = (1 - t_tok[..., None]) * actions + t_tok[..., None] * noise
-        x_t = torch.where(in_prefix[..., None], actions + jitter, x_t)
-        return x_t, t_tok, noise - actions, in_prefix
-
-    def forward(self, batch: dict, draws: Draws) -> torch.Tensor:
-        """The training loss (what DistributedDataParallel wraps)."""
-        return self.loss(batch, draws)
-
-    def loss(self, batch: dict, draws: Draws | None = None) -> torch.Tensor:
-        """Flow-matching loss with training-time RTC on a batch from `ChunkDataset`: the squared error of the
-        predicted velocity on each draw's postfix (inside the episode), averaged per draw, then over draws and
-        samples (so equal DDP shards average to the global batch's loss). The observation is encoded once for
-        its k draws: the head sees k noisy chunks per encoder pass, where the encoder is most of the cost."""
-        actions = batch["actions"]
-        draws = draws or self.draw(len(actions))
-        prompts = [compose_prompt(p, o if op else "", s if sub else "")
-                   for p, o, s, op, sub in zip(batch["prompt"], batch["operator_id"], batch["subtask"],
-                                               draws.operator.tolist(), draws.subtask.tolist(), strict=True)]
-        cond = self.encode(batch["images"], batch["state"], prompts, draws.drop_proprio.to(actions.device),
+    def condition_batch(self, batch: dict, prompts: list[str], draws: Draws
+                        ) -> tuple[Conditioning, torch.Tensor | None]:
+        cond = self.encode(batch["images"], batch["state"], prompts, draws.drop_proprio.to(batch["actions"].device),
                            self.teacher_environment(batch, draws))
-        x_t, t_tok, target, in_prefix = self.flow_inputs(actions, draws)
-        k = draws.t.shape[1]
-        aux = self.aux_terms(cond, batch) if self.training else None
-        if k > 1:
-            cond = Conditioning(cond.vector.repeat_interleave(k, 0),
-                                None if cond.memory is None else cond.memory.repeat_interleave(k, 0))
-        error = F.mse_loss(self.velocity(x_t, t_tok, cond), target, reduction="none").mean(-1)
-        weight = (~in_prefix & ~batch["action_is_pad"].to(actions.device).repeat_interleave(k, 0)).float()
-        loss = ((error * weight).sum(1) / weight.sum(1).clamp(min=1.0)).mean()
-        return loss if aux is None else loss + aux
+        return cond, self.aux_terms(cond, batch) if self.training else None
+
+    def prompt_encoder_trainable(self, trainable: bool) -> None:
+        self.text.requires_grad_(trainable)
+
+    def write_files(self, folder: Path, vocabulary_from: Path | None = None) -> None:
+        """A CLIP text encoder's vocabulary, from its weights folder, or from `vocabulary_from` (the parent
+        checkpoint, for a run continued where that folder is gone)."""
+        if self.config.text_weights:
+            for name in ("vocab.json", "merges.txt"):
+                source = Path(self.config.text_weights) / name
+                shutil.copyfile(source if source.is_file() else Path(vocabulary_from) / name, folder / name)
 
     def teacher_environment(self, batch: dict, draws: Draws) -> torch.Tensor | None:
         """(B, environment_dim): the recorded environment state where the head is to be given it in place of the
@@ -373,34 +493,16 @@ class ABCPolicy(nn.Module):
         error = F.mse_loss(predicted, actions, reduction="none").mean(-1)
         return (error * inside).sum(1) / inside.sum(1).clamp(min=1.0)
 
-    # -- inference ----------------------------------------------------------------------------------------------
-    @torch.no_grad()
-    def sample(self, cond: Conditioning, prefix: torch.Tensor | None = None, steps: int = 10,
-               generator: torch.Generator | None = None) -> torch.Tensor:
-        """A normalized action chunk (B, chunk, action_dim) by `steps` Euler steps from noise; `prefix`
-        (B, d, action_dim), the actions already executed, is pinned after every step (inference-time RTC)."""
-        c = self.config
-        b = cond.vector.shape[0]
-        device = cond.vector.device
-        x = torch.randn(b, c.chunk, c.action_dim, generator=generator).to(device)
-        d = 0 if prefix is None else prefix.shape[1]
-        in_prefix = torch.arange(c.chunk, device=device)[None].expand(b, -1) < d
-        for i in range(steps):
-            t = 1.0 - i / steps
-            if d:
-                x[:, :d] = prefix
-            t_tok = torch.where(in_prefix, torch.zeros(b, c.chunk, device=device),
-                                torch.full((b, c.chunk), t, device=device))
-            x = x - (1.0 / steps) * self.velocity(x, t_tok, cond)
-        if d:
-            x[:, :d] = prefix
-        return x
 
-
-def build_policy(config: PolicyConfig, tokenizer_dir: str | None = None) -> ABCPolicy:
+def build_policy(config: PolicyConfig, tokenizer_dir: str | None = None) -> FlowPolicy:
     """A policy for `config`. Fresh (no `tokenizer_dir`): the vision and text encoders start from their weight
     files when named, and the returned policy's config records the architecture read from them. From a
-    checkpoint (`tokenizer_dir` holds its CLIP vocabulary): the same architecture, weights loaded by the caller."""
+    checkpoint (`tokenizer_dir`, its folder, holds its tokenizers): the same architecture, weights loaded by the
+    caller. An ABC-VLA config builds that family (abc_core.models.vla.build_vla)."""
+    if config.family == "vla":
+        from abc_core.models.vla import build_vla
+
+        return build_vla(config, tokenizer_dir)
     from abc_core.models.text import ClipText, ClipTokenizer, load_clip_text
     from abc_core.models.weights import load_vision
 

@@ -131,9 +131,9 @@ class ServedPolicy:
     def metadata(self) -> dict:
         c = self.policy.config
         return {
-            "policy": "abc-dit", "checkpoint": str(self.checkpoint), "preset": c.preset,
+            "policy": f"abc-{c.family}", "checkpoint": str(self.checkpoint), "preset": c.preset,
             "action_horizon": c.chunk, "action_dim": c.action_dim, "fps": layout.FPS,
-            "cameras": list(ROLE_ALIASES), "image_size": c.vision.image_size, "state_names": list(layout.JOINT_NAMES),
+            "cameras": list(ROLE_ALIASES), "image_size": c.image_size, "state_names": list(layout.JOINT_NAMES),
             "gripper": "0 closed, 1 open", "default_prompt": self.prompt or "", "euler_steps": self.steps,
             "max_prefix": self.max_prefix,
         }

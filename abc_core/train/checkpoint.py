@@ -8,6 +8,8 @@
         norm_stats.json     the normalization the policy was trained with (what the runner must use)
         trainer.pt          optimizer, scheduler, RNG states and data position: exact resume
         vocab.json merges.txt   the CLIP tokenizer, when the text encoder is CLIP's
+        vlm_tokenizer/      ABC-VLA: its VLM folder's tokenizer, when it started from one
+        fast_tokenizer.json ABC-VLA with the xattn-fast connector: the FAST tokenizer it trained with
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from abc_core.data.norm import NormStats
-from abc_core.models.policy import ABCPolicy, PolicyConfig, build_policy
+from abc_core.models.policy import FlowPolicy, PolicyConfig, build_policy
 
 WEIGHTS = "model.safetensors"  #: the weights the optimizer trained
 EMA_WEIGHTS = "ema.safetensors"  #: their exponential moving average, where the run kept one
@@ -33,11 +35,11 @@ def step_dir(run_dir: Path, step: int) -> Path:
     return Path(run_dir) / "checkpoints" / f"step_{step:07d}"
 
 
-def save_checkpoint(folder: Path, policy: ABCPolicy, meta: dict, norm_stats: Path, trainer: dict | None,
-                    vocabulary_from: Path | None = None, ema: ABCPolicy | None = None) -> Path:
-    """Write a checkpoint folder atomically: the trained weights and, given `ema`, their moving average. A CLIP
-    text encoder's vocabulary is copied from its weights folder, or from `vocabulary_from` (the parent
-    checkpoint, for a run continued where that folder is gone)."""
+def save_checkpoint(folder: Path, policy: FlowPolicy, meta: dict, norm_stats: Path, trainer: dict | None,
+                    vocabulary_from: Path | None = None, ema: FlowPolicy | None = None) -> Path:
+    """Write a checkpoint folder atomically: the trained weights and, given `ema`, their moving average, and the
+    policy's tokenizer files (`FlowPolicy.write_files`; `vocabulary_from`: the parent checkpoint, for a run
+    continued where a CLIP weights folder is gone)."""
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{folder.name}-", dir=folder.parent))
@@ -47,10 +49,7 @@ def save_checkpoint(folder: Path, policy: ABCPolicy, meta: dict, norm_stats: Pat
                 save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}, str(tmp / weights))
         (tmp / "config.json").write_text(json.dumps({**meta, "policy": policy.config.to_json()}, indent=1))
         shutil.copyfile(norm_stats, tmp / "norm_stats.json")
-        if policy.config.text_weights:
-            for name in ("vocab.json", "merges.txt"):
-                source = Path(policy.config.text_weights) / name
-                shutil.copyfile(source if source.is_file() else Path(vocabulary_from) / name, tmp / name)
+        policy.write_files(tmp, vocabulary_from)
         if trainer is not None:
             torch.save(trainer, tmp / "trainer.pt")
         if folder.exists():
@@ -65,7 +64,7 @@ def save_checkpoint(folder: Path, policy: ABCPolicy, meta: dict, norm_stats: Pat
 @dataclass
 class Checkpoint:
     folder: Path
-    policy: ABCPolicy
+    policy: FlowPolicy
     norm: NormStats
     meta: dict
 

@@ -7,14 +7,21 @@ from dataclasses import dataclass, field, fields, make_dataclass, replace
 
 SCHEDULES = ("constant", "cosine", "linear")
 
-#: what a setting left at none becomes, by model preset: the tiny preset's recipe for a CPU (README: learning)
-#: and, for the paper's sizes, ABC's
+#: what a setting left at none becomes, by model preset: the tiny preset's recipe for a CPU (README: learning),
+#: ABC's for the paper's sizes, and ABC-VLA's (its presets, vla-*): ABC's with the gradient's values also clipped
 PRESET_RECIPES = {
     "tiny": {"lr": 3e-4, "warmup_steps": 100, "schedule": "cosine", "freeze_text": True, "augment_geometry": False,
-             "start_weight": 1.0},
+             "start_weight": 1.0, "grad_clip_value": 0.0},
     "paper": {"lr": 1e-4, "warmup_steps": 1000, "schedule": "constant", "freeze_text": False,
-              "augment_geometry": True, "start_weight": 0.0},
+              "augment_geometry": True, "start_weight": 0.0, "grad_clip_value": 0.0},
+    "vla": {"lr": 1e-4, "warmup_steps": 1000, "schedule": "constant", "freeze_text": False,
+            "augment_geometry": True, "start_weight": 0.0, "grad_clip_value": 100.0},
 }
+
+
+def recipe_of(preset: str) -> str:
+    """Which of PRESET_RECIPES a model preset trains with."""
+    return "tiny" if preset == "tiny" else "vla" if preset.startswith("vla-") else "paper"
 
 
 def by_preset(name: str) -> str:
@@ -49,6 +56,8 @@ class TrainConfig:
     weight_decay: float = setting(0.01, "AdamW weight decay (not on biases and norms)")
     betas: tuple[float, float] = setting((0.9, 0.95), "AdamW betas")
     grad_clip: float = setting(10.0, "gradient-norm clip")
+    grad_clip_value: float | None = setting(None, "clip each gradient value to ± this first; 0: not"
+                                            + by_preset("grad_clip_value"))
     ema_decay: float | None = setting(0.999, "decay of the weights' moving average, which evaluation, serving and "
                                              "finetuning use (warmed up as min(decay, (1+n)/(10+n))); none: no EMA")
     accumulate: int = setting(1, "micro-batches per optimizer step")
@@ -110,7 +119,7 @@ class TrainConfig:
 
     def for_preset(self, preset: str) -> TrainConfig:
         """This config with what it leaves at none taken from the model preset's recipe."""
-        recipe = PRESET_RECIPES.get(preset, PRESET_RECIPES["paper"])
+        recipe = PRESET_RECIPES[recipe_of(preset)]
         return replace(self, **{k: v for k, v in recipe.items() if getattr(self, k) is None})
 
 

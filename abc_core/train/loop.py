@@ -37,7 +37,8 @@ from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef, environm
 from abc_core.data.labels import label_vocabulary
 from abc_core.data.mixture import MixtureSampler, normalize_weights
 from abc_core.data.norm import STD_FLOOR, NormStats, Stats
-from abc_core.models.policy import ABCPolicy, build_policy
+from abc_core.models.fast import FastTokenizer
+from abc_core.models.policy import FlowPolicy, build_policy
 from abc_core.models.resnet import ResNet
 from abc_core.plots import pyplot, save_png
 from abc_core.train.checkpoint import EMA_WEIGHTS, latest, load_checkpoint, save_checkpoint, step_dir
@@ -58,7 +59,8 @@ class RunRecorder(Protocol):
     def record_metrics(self, run_id: str, step: int, metrics: dict[str, float]) -> None: ...
 
     def record_checkpoint(self, checkpoint_id: str, run_id: str, step: int, preset: str, conditioning: str,
-                          path: str, parent: str | None, mixture: dict | None, metrics: dict) -> None: ...
+                          path: str, parent: str | None, mixture: dict | None, metrics: dict,
+                          family: str = "dit") -> None: ...
 
     def prune_checkpoint(self, checkpoint_id: str) -> None: ...
 
@@ -161,21 +163,21 @@ def cpu_has_amx_bf16() -> bool:
     return torch.cpu._is_amx_tile_supported() and torch.cpu._is_avx512_bf16_supported()
 
 
-def bf16_convolutions(cfg: TrainConfig, device: torch.device, policy: ABCPolicy) -> bool:
+def bf16_convolutions(cfg: TrainConfig, device: torch.device, policy: FlowPolicy) -> bool:
     """`auto` on a CPU with AMX-BF16 runs a ResNet's convolutions, and only those, in bf16: there they were
     measured 1.9× faster than fp32, where the small head's bf16 matmuls were slower than fp32 ones (bench.train)."""
-    return (cfg.precision == "auto" and device.type == "cpu" and isinstance(policy.vision, ResNet)
+    return (cfg.precision == "auto" and device.type == "cpu" and isinstance(getattr(policy, "vision", None), ResNet)
             and cpu_has_amx_bf16())
 
 
-def precision_applied(cfg: TrainConfig, device: torch.device, policy: ABCPolicy) -> str:
+def precision_applied(cfg: TrainConfig, device: torch.device, policy: FlowPolicy) -> str:
     """What `cfg.precision` became on this device, as the run's config records it."""
     if bf16_convolutions(cfg, device, policy):
         return "bf16 convolutions"
     return "bf16" if bf16_step(cfg, device) else "fp32"
 
 
-def vision_lr_scale(cfg: TrainConfig, policy: ABCPolicy) -> float:
+def vision_lr_scale(cfg: TrainConfig, policy: FlowPolicy) -> float:
     """The vision encoder's LR multiple: as set, else 0.1 for pretrained weights (ABC's value for DINOv3) and
     1.0 for an encoder that starts from random weights, which has everything to learn."""
     if cfg.vision_lr_scale is not None:
@@ -183,7 +185,7 @@ def vision_lr_scale(cfg: TrainConfig, policy: ABCPolicy) -> float:
     return 0.1 if policy.config.vision_weights else 1.0
 
 
-def param_groups(policy: ABCPolicy, cfg: TrainConfig) -> list[dict]:
+def param_groups(policy: FlowPolicy, cfg: TrainConfig) -> list[dict]:
     """Vision encoder at lr × `vision_lr_scale`; no weight decay on biases, norms and embeddings (1-D tensors)."""
     groups: dict[tuple[bool, bool], list] = {}
     for name, p in policy.named_parameters():
@@ -193,6 +195,19 @@ def param_groups(policy: ABCPolicy, cfg: TrainConfig) -> list[dict]:
     return [{"params": ps, "lr": cfg.lr * (scale if vision else 1.0),
              "weight_decay": cfg.weight_decay if decay else 0.0, "name": f"{'vision' if vision else 'head'}"}
             for (vision, decay), ps in groups.items()]
+
+
+def fast_tokenizer(job: TrainJob, samples: int = 4096) -> FastTokenizer:
+    """ABC-VLA's FAST tokenizer for a fresh xattn-fast run: its BPE trained on up to `samples` normalized action
+    chunks drawn evenly from the training episodes (actions only: no frame is decoded)."""
+    data = ChunkDataset(job.train_episodes, NormStats.load(Path(job.norm_stats)), DataConfig(images=False))
+    picks = np.linspace(0, len(data) - 1, min(samples, len(data))).round().astype(int)
+    chunks = np.stack([data[int(i)]["actions"].numpy() for i in picks])
+    v = job.policy.vla
+    tokenizer = FastTokenizer.train(chunks, vocab_size=v.fast_vocab, scale=v.fast_scale)
+    log.info("%s: FAST tokenizer trained on %d chunks: %d tokens, %.1f per chunk", job.run_id, len(chunks),
+             tokenizer.vocab_size, np.mean([len(t) for t in tokenizer.encode(chunks)]))
+    return tokenizer
 
 
 def augmentation(cfg: TrainConfig) -> AugmentConfig | None:
@@ -246,7 +261,7 @@ def sample_weights(parts: list[ChunkDataset], cfg: TrainConfig) -> list[np.ndarr
 
 
 @torch.no_grad()
-def evaluate(policy: ABCPolicy, data: ChunkDataset, cfg: TrainConfig, device: torch.device) -> dict[str, float]:
+def evaluate(policy: FlowPolicy, data: ChunkDataset, cfg: TrainConfig, device: torch.device) -> dict[str, float]:
     """val loss (the training loss on held-out steps, fixed noise) and val action error (mean L2 over the chunk
     between 10-step samples without a prefix and the true actions, in normalized units, over the action dimensions
     that move in the data: a near-constant one says nothing of the policy)."""
@@ -332,9 +347,11 @@ class Trainer:
                 "max_prefix", "prefix_noise", "time_alpha", "flow_draws", "p_operator", "p_subtask", "p_drop_proprio")})
         else:
             policy = build_policy(job.policy)
+            if job.policy.conditioning == "xattn-fast":
+                policy.fast = fast_tokenizer(job)
         self.labels = self._labels(resume)
         self.policy = policy.to(self.device)
-        self.policy.text.requires_grad_(not cfg.freeze_text)
+        self.policy.prompt_encoder_trainable(not cfg.freeze_text)
         if bf16_convolutions(cfg, self.device, self.policy):
             self.policy.vision.trunk_dtype = torch.bfloat16  # the EMA copy below keeps it
         self.ema = None
@@ -389,7 +406,7 @@ class Trainer:
         return stats
 
     @property
-    def evaluated(self) -> ABCPolicy:
+    def evaluated(self) -> FlowPolicy:
         """The weights evaluation uses: the moving average where the run keeps one."""
         return self.ema.module if self.ema is not None else self.policy
 
@@ -427,7 +444,7 @@ class Trainer:
         applied = {"threads": self.threads, "vision_lr_scale": vision_lr_scale(cfg, self.policy),
                    "precision": precision_applied(cfg, self.device, self.policy),
                    "near_constant_actions": idle}
-        size = self.policy.config.vision.image_size
+        size = self.policy.config.image_size
         train_set, sizes, weights = datasets(job.train_episodes, norm, DataConfig(
             image_size=size, augment=augmentation(cfg), seed=cfg.seed,
             frame_memory_gb=cfg.frame_memory_gb), job.mixture, environment)
@@ -465,6 +482,8 @@ class Trainer:
                 loss.backward()
                 running.append(loss.item() * cfg.accumulate)
                 self.position += 1
+            if cfg.grad_clip_value:
+                torch.nn.utils.clip_grad_value_(self.policy.parameters(), cfg.grad_clip_value)
             grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip)
             self.optimizer.step()
             if self.ema is not None:
@@ -576,7 +595,7 @@ class Trainer:
         if self.recorder:
             config = self.policy.config
             self.recorder.record_checkpoint(checkpoint_id, job.run_id, self.step, config.preset, config.conditioning,
-                                           str(folder), job.parent, job.mixture, metrics)
+                                           str(folder), job.parent, job.mixture, metrics, config.family)
         kept = {step_dir(self.run_dir, b["step"]) for b in keep} | {folder}
         for older in (self.run_dir / "checkpoints").glob("step_*"):
             if older == folder:
