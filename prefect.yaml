@@ -31,6 +31,11 @@ deployments:
     description: pretrain ABC-DiT on catalog episodes (SQL selection or mixture); reruns resume
     parameters: {preset: tiny, train: {steps: 2000, batch_size: 32}}
     work_pool: {name: abc}
+  - name: vla
+    entrypoint: flows/pretrain.py:pretrain
+    description: pretrain ABC-VLA (Gemma 3 + the DiT head; vlm_weights, a local Hugging Face folder, or random vla-tiny)
+    parameters: {preset: vla-tiny, conditioning: adaln, vlm_weights: null, train: {steps: 2000, batch_size: 32}}
+    work_pool: {name: abc}
   - name: default
     entrypoint: flows/sim_eval.py:sim_eval
     description: score checkpoints × tasks × seeded trials in simulation (rubric breakdown, rollout videos)

@@ -8,9 +8,12 @@ Measured in one run and printed as tables, with the machine's load at start and 
    with 1 thread in fp32 and with the ResNet's convolutions in bf16 (what precision `auto` does on an AMX CPU);
 2. inference ms per chunk (10 Euler steps, one observation): vision features computed once and reused by
    every step, against recomputing them at every step; eager against torch.compile of the action head;
-3. per preset, parameter counts (backbone / head / total) and training FLOPs per sample (3 × the forward pass,
+3. ABC-VLA's vla-tiny (adaln connector) beside ABC-DiT tiny in the same run, 1 thread: training samples/s with
+   k = 1 and k = 8 flow draws per sample, and inference ms per chunk with the VLM's features cached against
+   recomputed at every Euler step;
+4. per preset, parameter counts (backbone / head / total) and training FLOPs per sample (3 × the forward pass,
    counted by torch.utils.flop_counter on the meta device) beside the paper's xL figures
-   (backbone 0.329 + head 0.349 = 0.678 TFLOPs).
+   (backbone 0.329 + head 0.349 = 0.678 TFLOPs), and ABC-VLA's vla-4b with k = 1 and k = 8.
 """
 
 from __future__ import annotations
@@ -32,8 +35,9 @@ from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef, make_loa
 from abc_core.data.norm import compute_norm_stats
 from abc_core.formats import recorder, synthetic
 from abc_core.formats.source import source_uri
-from abc_core.models.policy import HEAD_PRESETS, ABCPolicy, PolicyConfig, count_parameters, preset
+from abc_core.models.policy import HEAD_PRESETS, ABCPolicy, PolicyConfig, build_policy, count_parameters, preset
 from abc_core.models.vit import VIT_PRESETS
+from abc_core.models.vla import parameter_split
 from abc_core.train.loop import cpu_has_amx_bf16
 from abc_core.video.cache import CacheEpisode, write_episode
 from bench.machine import machine_load
@@ -63,11 +67,13 @@ def cache_episodes(root: Path) -> tuple[list[EpisodeRef], object]:
     return refs, compute_norm_stats(CacheEpisode(r.cache_uri).states_actions() for r in refs)
 
 
-def training_rate(refs, norm, workers: int, steps: int, trunk_dtype: torch.dtype | None = None
-                  ) -> tuple[float, float]:
+def training_rate(refs, norm, workers: int, steps: int, trunk_dtype: torch.dtype | None = None,
+                  config: PolicyConfig | None = None) -> tuple[float, float]:
+    """(samples/s, share of the time waiting for data) of `config` (default: the tiny preset) at batch 8."""
     torch.manual_seed(0)
-    policy = ABCPolicy(tiny())
-    policy.vision.trunk_dtype = trunk_dtype
+    policy = build_policy(config or tiny())
+    if trunk_dtype is not None:
+        policy.vision.trunk_dtype = trunk_dtype
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=0.01)
     data = ChunkDataset(refs, norm, DataConfig(image_size=policy.config.image_size))
     sampler = torch.utils.data.RandomSampler(data, replacement=True, num_samples=10**6,
@@ -91,8 +97,8 @@ def training_rate(refs, norm, workers: int, steps: int, trunk_dtype: torch.dtype
     return steps * 8 / total, waited / total
 
 
-def threaded_rate(refs, norm, threads: int, busy: bool, steps: int, trunk_dtype: torch.dtype | None = None
-                  ) -> float:
+def threaded_rate(refs, norm, threads: int, busy: bool, steps: int, trunk_dtype: torch.dtype | None = None,
+                  config: PolicyConfig | None = None) -> float:
     """Training samples/s with `threads` torch threads, alone or beside a busy process."""
     other = subprocess.Popen([sys.executable, "-c", BUSY]) if busy else None
     before = torch.get_num_threads()
@@ -100,7 +106,7 @@ def threaded_rate(refs, norm, threads: int, busy: bool, steps: int, trunk_dtype:
         if other:
             time.sleep(2)  # the other process is up and spinning
         torch.set_num_threads(threads)
-        return training_rate(refs, norm, 0, steps, trunk_dtype)[0]
+        return training_rate(refs, norm, 0, steps, trunk_dtype, config)[0]
     finally:
         torch.set_num_threads(before)
         if other:
@@ -108,11 +114,11 @@ def threaded_rate(refs, norm, threads: int, busy: bool, steps: int, trunk_dtype:
             other.wait()
 
 
-def inference_ms(policy: ABCPolicy, cached: bool, repeats: int = 5) -> float:
+def inference_ms(policy, cached: bool, repeats: int = 5) -> float:
     return 1000 * float(np.median(chunk_seconds(policy, cached, repeats)))
 
 
-def chunk_seconds(policy: ABCPolicy, cached: bool, repeats: int = 5, size: int = 96) -> list[float]:
+def chunk_seconds(policy, cached: bool, repeats: int = 5, size: int = 96) -> list[float]:
     """Seconds per chunk (after one warm-up) from `size` px views, the vision features computed once or at every
     Euler step."""
     images = torch.randint(0, 255, (1, 3, 3, size, size), dtype=torch.uint8)
@@ -153,6 +159,48 @@ def flops(name: str) -> dict[str, float]:
     return {"backbone": backbone, "head": total - backbone, "total": total}
 
 
+def vla_flops(draws: int) -> dict[str, float]:
+    """vla-4b's training TFLOPs per sample with `draws` flow draws: the VLM's pass (three 224 px views, the proprio
+    token, a prompt) and the rest (connector and head, k times)."""
+    with torch.device("meta"):
+        policy = build_policy(preset("vla-4b", flow_draws=draws))
+        batch = {"images": torch.zeros(1, 3, 3, 224, 224), "state": torch.zeros(1, 14),
+                 "actions": torch.zeros(1, 30, 14), "action_is_pad": torch.zeros(1, 30, dtype=torch.bool),
+                 "prompt": ["throw the plastic bottles into the bin"], "operator_id": [""], "subtask": [""]}
+        with torch.device("cpu"):
+            draws_ = policy.draw(1)
+        with FlopCounterMode(display=False) as vlm:
+            policy.context(batch["images"], batch["state"], batch["prompt"])
+        with FlopCounterMode(display=False) as whole:
+            policy.loss(batch, draws_)
+    backbone, total = 3 * vlm.get_total_flops() / 1e12, 3 * whole.get_total_flops() / 1e12
+    return {"backbone": backbone, "head": total - backbone, "total": total}
+
+
+def vla_table(refs, norm, steps: int) -> Table:
+    """vla-tiny beside ABC-DiT tiny on one thread: training rate with k = 1 and 8, inference with and without
+    the VLM's features cached."""
+    table = Table(title="ABC-VLA vla-tiny (adaln) beside ABC-DiT tiny, 1 torch thread")
+    for column in ("measure", "value"):
+        table.add_column(column)
+    for name, config in (("ABC-DiT tiny", tiny()), ("vla-tiny, k = 1", preset("vla-tiny", flow_draws=1)),
+                         ("vla-tiny, k = 8", preset("vla-tiny", flow_draws=8))):
+        rate = threaded_rate(refs, norm, 1, False, steps, config=config)
+        table.add_row(f"training samples/s, {name} (batch 8)", f"{rate:.1f}")
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for name, config in (("ABC-DiT tiny", tiny()), ("vla-tiny", preset("vla-tiny"))):
+            torch.manual_seed(0)
+            policy = build_policy(config).eval()
+            for cached in (True, False):
+                how = "features cached" if cached else "recomputed every step"
+                table.add_row(f"inference ms/chunk, {name}, {how}", f"{inference_ms(policy, cached):.1f}")
+    finally:
+        torch.set_num_threads(before)
+    return table
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=30, help="training steps per measurement")
@@ -180,6 +228,7 @@ def main() -> None:
             rate = threaded_rate(refs, norm, 1, False, args.steps, dtype)
             speed.add_row(f"training samples/s, 1 thread, {name}", f"{rate:.1f}")
         speed.add_row("  (precision auto on this CPU)", "bf16 convolutions" if cpu_has_amx_bf16() else "fp32")
+        vla = vla_table(refs, norm, args.steps)
     torch.manual_seed(0)
     policy = ABCPolicy(tiny()).eval()
     speed.add_row("inference ms/chunk, eager, vision features cached", f"{inference_ms(policy, True):.1f}")
@@ -191,6 +240,7 @@ def main() -> None:
         speed.add_row("inference ms/chunk, torch.compile(head), cached", f"{ms:.1f}")
         speed.add_row("  (torch.compile warm-up, s)", f"{time.perf_counter() - start:.0f}")
     console.print(speed)
+    console.print(vla)
 
     sizes = Table(title="presets: parameters and training TFLOPs per sample (3 × forward)")
     for column in ("preset", "backbone M", "head M", "total M", "backbone TF", "head TF", "total TF"):
@@ -204,6 +254,12 @@ def main() -> None:
         sizes.add_row(name, f"{backbone / 1e6:.1f}", f"{(total - backbone - text) / 1e6:.1f}", f"{total / 1e6:.1f}",
                       f"{f['backbone']:.3f}", f"{f['head']:.3f}", f"{f['total']:.3f}")
     sizes.add_row("paper xL", "85.7", "1930", "2016", *(f"{PAPER_XL[k]:.3f}" for k in ("backbone", "head", "total")))
+    with torch.device("meta"):
+        split = parameter_split(build_policy(preset("vla-4b")))
+    for draws in (1, 8):
+        f = vla_flops(draws)
+        sizes.add_row(f"vla-4b, k = {draws}", f"{split['backbone'] / 1e6:.0f}", f"{split['head'] / 1e6:.1f}",
+                      f"{split['total'] / 1e6:.0f}", f"{f['backbone']:.3f}", f"{f['head']:.3f}", f"{f['total']:.3f}")
     console.print(sizes)
     console.print(f"machine load (1/5/15 min) at start {load_start}, at end {machine_load()}; "
                   f"torch threads {torch.get_num_threads()}")

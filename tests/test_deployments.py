@@ -19,7 +19,7 @@ def test_every_entrypoint_resolves_to_a_flow_and_its_parameters_validate():
         names.add(f"{flow.name}/{d['name']}")
         flow.validate_parameters(d.get("parameters", {}) | ({"path": "/data"} if flow.name == "ingest" else {}))
     assert names == {"prepare-data/default", "ingest/default", "reencode/default", "index/default",
-                     "pretrain/default", "sim-eval/default", "sim-eval-sweep/default", "real-eval-queue/default",
-                     "finetune/default", "dagger-round/default"}
+                     "pretrain/default", "pretrain/vla", "sim-eval/default", "sim-eval-sweep/default",
+                     "real-eval-queue/default", "finetune/default", "dagger-round/default"}
     sweep = next(d for d in spec["deployments"] if d["entrypoint"].endswith(":sim_eval_sweep"))
     assert sweep["schedules"][0]["interval"] > 0  # the sweep runs on a schedule

@@ -1,5 +1,6 @@
 """ABC-VLA: vla-tiny (transformers' Gemma 3 classes, random weights) with each connector, the k flow draws on one
-VLM pass, FAST tokens, a local Hugging Face folder, and `abc train --model vla` through to sim-eval and serving."""
+VLM pass, FAST tokens, a local Hugging Face folder, and `abc train --model vla` through sim-eval, a finetune, a
+DAgger round and serving."""
 
 import json
 
@@ -192,11 +193,13 @@ def test_the_paper_shape_on_the_meta_device():
 
 
 @pytest.mark.usefixtures("prefect_harness")
-def test_abc_train_model_vla_then_sim_eval_and_serving(workspace, tmp_path):
+def test_abc_train_model_vla_then_sim_eval_finetune_dagger_and_serving(workspace, tmp_path):
     from abc_core.formats import synthetic
     from abc_core.robot.policy_server import ServedPolicy
     from abc_core.train.checkpoint import load_checkpoint
     from catalog import Catalog
+    from flows.dagger_round import dagger_round
+    from flows.finetune import finetune
     from flows.prepare_data import prepare_data
     from flows.sim_eval import sim_eval
 
@@ -217,8 +220,33 @@ def test_abc_train_model_vla_then_sim_eval_and_serving(workspace, tmp_path):
     assert out["trials_run"] == 1
     assert catalog.rows("SELECT count(*) AS n FROM trials WHERE checkpoint_id = 'vla-run/step_0000002'")[0]["n"] == 1
 
+    tiny = {"steps": 1, "batch_size": 2, "warmup_steps": 1}
+    tuned = finetune("vla-run/step_0000002", datasets=["demo"], train=tiny)
+    child = catalog.checkpoint(tuned["last"])
+    assert (child["family"], child["parent"]) == ("vla", "vla-run/step_0000002")
+    assert load_checkpoint(child["path"]).policy.fast.encode(np.zeros((1, 30, 14))) == checkpoint.policy.fast.encode(
+        np.zeros((1, 30, 14)))  # the parent's FAST tokenizer, not a new one
+    round_ = dagger_round(tuned["last"], episodes=1, train=tiny, eval_trials=1, eval_seconds=1.0, stall_s=1.0,
+                          image_size=64)
+    assert catalog.checkpoint(round_["new_checkpoint"])["family"] == "vla"
+
     served = ServedPolicy(row["path"], prompt="put the bottle in the rack")
     assert served.metadata()["policy"] == "abc-vla" and served.metadata()["image_size"] == 64
     images = {role: np.zeros((48, 64, 3), np.uint8) for role in ("top", "left", "right")}
     answer = served.infer({"images": images, "state": np.zeros(14, np.float32)})
     assert answer["actions"].shape == (30, 14) and np.isfinite(answer["actions"]).all()
+
+
+def test_an_images_tokens_see_each_other_and_the_sequence_is_causal_otherwise():
+    policy = vla("xattn").eval()
+    b = batch(1)
+    other_corner, other_camera = b["images"].clone(), b["images"].clone()
+    other_corner[0, 0, :, 48:, 48:] = 255 - other_corner[0, 0, :, 48:, 48:]  # camera 0's last patches
+    other_camera[0, 1] = 255 - other_camera[0, 1]  # all of camera 1
+    with torch.no_grad():
+        states = [policy.context(images, b["state"], ["lift"])[0][0] for images in (b["images"], other_corner,
+                                                                                     other_camera)]
+    per_image = 16
+    assert not torch.allclose(states[0][0], states[1][0])  # camera 0's first token sees its last ones
+    assert torch.allclose(states[0][:per_image], states[2][:per_image], atol=1e-6)  # but not camera 1, after it
+    assert not torch.allclose(states[0][-1], states[2][-1])  # <action_start> sees every camera

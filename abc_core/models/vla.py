@@ -242,6 +242,27 @@ def load_tokenizer(folder: str | Path):
         raise VLMWeightsError(f"{folder}: cannot load the VLM's tokenizer ({e})") from e
 
 
+def padded(rows: list[list[int]], device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Token id lists as (B, longest) ids, zero-padded on the right, and the mask of the real ones."""
+    ids = torch.zeros(len(rows), max(map(len, rows)), dtype=torch.long, device=device)
+    mask = torch.zeros(ids.shape, dtype=torch.bool, device=device)
+    for i, row in enumerate(rows):
+        ids[i, : len(row)] = torch.tensor(row, dtype=torch.long, device=device)
+        mask[i, : len(row)] = True
+    return ids, mask
+
+
+def attention_mask(real: torch.Tensor, image_of: torch.Tensor, window: int | None) -> torch.Tensor:
+    """(B, 1, L, L) bool, True where a query may attend a key: causal (within `window` tokens back for Gemma 3's
+    sliding layers) or both in the same image (`image_of`: each position's image, −1 for text), and never to
+    padding (`real` (B, L) False)."""
+    position = torch.arange(real.shape[1], device=real.device)
+    back = position[:, None] - position[None, :]
+    allowed = (back >= 0) & (back < window if window else True)
+    allowed = allowed | ((image_of[:, None] == image_of[None, :]) & (image_of[:, None] >= 0))
+    return (allowed[None] & real[:, None, :])[:, None]
+
+
 # -- the connectors --------------------------------------------------------------------------------------------
 class QueryPool(nn.Module):
     """`queries` learned queries attend to the VLM's tokens (QK-norm, padding masked): (B, queries, width)."""
@@ -327,42 +348,36 @@ class VLAPolicy(FlowPolicy):
         """One VLM pass: (context states (B, L, hidden), their mask (B, L), and given `fast_ids`, the FAST logits
         (B, n + 1, fast vocabulary + 1) at `<action_start>` and at each FAST token). The sequence is the images'
         tokens, the proprio token, the prompt padded to the batch's longest, `<action_start>`, then the FAST
-        tokens; positions skip the padding, so a sample's states do not depend on what it is batched with."""
+        tokens. Attention is causal except within an image, whose tokens see each other (Gemma 3's own mask);
+        padding is masked and skipped by the positions, so a sample's states do not depend on its batch."""
         b, cams = images.shape[:2]
         x = images.flatten(0, 1)
         x = x.float() / 255.0 if not x.is_floating_point() else x
         image_tokens = self.vlm.get_image_features(pixel_values=self.pixels(x)).pooler_output
+        per_image = image_tokens.shape[1]
         image_tokens = image_tokens.reshape(b, -1, image_tokens.shape[-1])
+        dtype, device = image_tokens.dtype, image_tokens.device
         proprio = self.proprio_token(state)
         if drop_proprio is not None:
             proprio = torch.where(drop_proprio[:, None], self.no_proprio_token.expand_as(proprio), proprio)
-        device = image_tokens.device
-        ids = self.prompt_ids(prompts)
-        width = max(map(len, ids))
-        prompt = torch.zeros(b, width, dtype=torch.long, device=device)
-        prompt_mask = torch.zeros(b, width, dtype=torch.bool, device=device)
-        for i, row in enumerate(ids):
-            prompt[i, : len(row)] = torch.tensor(row, device=device)
-            prompt_mask[i, : len(row)] = True
-        parts = [image_tokens, proprio[:, None].to(image_tokens.dtype),
-                 self.vlm.language_model.embed_tokens(prompt).to(image_tokens.dtype),
-                 self.action_start.expand(b, 1, -1).to(image_tokens.dtype)]
+        prompt, prompt_mask = padded(self.prompt_ids(prompts), device)
+        parts = [image_tokens, proprio[:, None].to(dtype), self.vlm.language_model.embed_tokens(prompt).to(dtype),
+                 self.action_start.expand(b, 1, -1).to(dtype)]
         ones = torch.ones(b, image_tokens.shape[1] + 1, dtype=torch.bool, device=device)
         masks = [ones, prompt_mask, ones[:, :1]]
         if fast_ids is not None:
-            n = max(map(len, fast_ids))
-            fast = torch.zeros(b, n, dtype=torch.long, device=device)
-            fast_mask = torch.zeros(b, n, dtype=torch.bool, device=device)
-            for i, row in enumerate(fast_ids):
-                fast[i, : len(row)] = torch.tensor(row, device=device)
-                fast_mask[i, : len(row)] = True
-            parts.append(self.fast_embed(fast).to(image_tokens.dtype))
+            fast, fast_mask = padded(fast_ids, device)
+            parts.append(self.fast_embed(fast).to(dtype))
             masks.append(fast_mask)
         mask = torch.cat(masks, dim=1)
-        positions = (mask.long().cumsum(1) - 1).clamp(min=0)
-        states = self.vlm.language_model(inputs_embeds=torch.cat(parts, dim=1), attention_mask=mask.long(),
-                                         position_ids=positions).last_hidden_state
-        length = image_tokens.shape[1] + 2 + width  # the context: up to and with <action_start>
+        image_of = torch.full((mask.shape[1],), -1, device=device)
+        image_of[: cams * per_image] = torch.arange(cams, device=device).repeat_interleave(per_image)
+        text = self.vlm.config.text_config
+        states = self.vlm.language_model(
+            inputs_embeds=torch.cat(parts, dim=1), position_ids=(mask.long().cumsum(1) - 1).clamp(min=0),
+            attention_mask={kind: attention_mask(mask, image_of, text.sliding_window if kind == "sliding_attention"
+                                                 else None) for kind in set(text.layer_types)}).last_hidden_state
+        length = image_tokens.shape[1] + 2 + prompt.shape[1]  # the context: up to and with <action_start>
         logits = None
         if fast_ids is not None:
             logits = self.fast_out(states[:, length - 1:])  # <action_start> predicts the first FAST token
