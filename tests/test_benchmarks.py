@@ -6,11 +6,15 @@ from bench import eval as bench_eval
 from bench import privileged
 from bench import robot as bench_robot
 from bench import train as bench_train
+from bench import vla_connectors
 
 
 def test_each_benchmark_builds_its_policies(tmp_path):
     assert ABCPolicy(bench_train.tiny()).config.conditioning == "adaln"  # the tiny recipe, less the state target
     assert privileged.privileged_policy(1).config.state_dim == 14 + privileged.POSE_DIM
     assert load_checkpoint(bench_eval.untrained_checkpoint(tmp_path)).policy.config.preset == "tiny"
+    assert set(vla_connectors.CONNECTORS) == {"adaln", "xattn", "xattn-fast"}
+    flops = bench_train.vla_flops(1)  # vla-4b on the meta device
+    assert 15 < flops["backbone"] < 20 and 0 < flops["head"] < 0.1
     ticks = bench_robot.jitter(60.0, spin=True, busy=False, seconds=0.5)
     assert 20 <= ticks["ticks"] <= 35 and ticks["p50"] < 5000  # a node ticked at its rate, timed by its messages

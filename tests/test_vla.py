@@ -250,3 +250,22 @@ def test_an_images_tokens_see_each_other_and_the_sequence_is_causal_otherwise():
     assert not torch.allclose(states[0][0], states[1][0])  # camera 0's first token sees its last ones
     assert torch.allclose(states[0][:per_image], states[2][:per_image], atol=1e-6)  # but not camera 1, after it
     assert not torch.allclose(states[0][-1], states[2][-1])  # <action_start> sees every camera
+
+
+def test_a_folder_at_another_image_size_is_resized_to_the_presets(tmp_path):
+    from abc_core.models.vla import tiny_vlm
+
+    torch.manual_seed(0)
+    wide = build_policy(preset("vla-tiny", vla={"vlm": tiny_vlm(96), "image_size": 96}))
+    folder = save_vlm_folder(wide, tmp_path / "gemma-96")
+    loaded = build_policy(preset("vla-tiny", vlm_weights=str(folder))).eval()  # the preset's 64 px
+    embeddings = loaded.vlm.vision_tower.embeddings
+    assert embeddings.position_embedding.weight.shape[0] == (64 // 8) ** 2  # from 12 × 12 positions to 8 × 8
+    corner = wide.vlm.vision_tower.embeddings.position_embedding.weight.view(12, 12, -1)[0, 0]
+    assert torch.allclose(embeddings.position_embedding.weight.view(8, 8, -1)[0, 0], corner, atol=0.5)
+    assert torch.equal(loaded.vlm.vision_tower.embeddings.patch_embedding.weight,
+                       wide.vlm.vision_tower.embeddings.patch_embedding.weight)
+    b = batch(1)
+    with torch.no_grad():
+        states, mask, _ = loaded.context(b["images"], b["state"], ["lift"])
+    assert states.shape[1] == 3 * 16 + 1 + 5 + 1 and torch.isfinite(states).all()  # still 16 tokens per image

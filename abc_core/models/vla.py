@@ -82,7 +82,7 @@ def tiny_vlm(image_size: int = 64) -> dict:
                             sliding_window=128, layer_types=["sliding_attention", "full_attention"],
                             max_position_embeddings=1024, pad_token_id=0, bos_token_id=1, eos_token_id=2)
     vision = SiglipVisionConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=2,
-                                image_size=image_size, patch_size=8)
+                                image_size=image_size, patch_size=8, vision_use_head=False)
     return Gemma3Config(text_config=text.to_dict(), vision_config=vision.to_dict(), mm_tokens_per_image=16,
                         image_token_index=BYTE_VOCAB - 1).to_dict()
 
@@ -182,7 +182,7 @@ def resize_siglip(vlm: nn.Module, image_size: int) -> None:
     `interpolate_pos_encoding` does), and the projector pools the new patch grid to the same tokens per image."""
     from transformers.models.gemma3.modeling_gemma3 import Gemma3MultiModalProjector
 
-    embeddings = vlm.vision_tower.vision_model.embeddings
+    embeddings = vlm.vision_tower.embeddings
     patch = vlm.config.vision_config.patch_size
     old = embeddings.position_embedding.weight.data
     side, new_side = round(old.shape[0] ** 0.5), image_size // patch
