@@ -2,7 +2,7 @@
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test lock bench bench-learning bench-dagger system
+.PHONY: demo test lock bench bench-learning bench-dagger bench-vla system
 
 # Exactly the versions the suite was tested with: requirements.lock pins every package with its hashes (torch as
 # the CPU 2.13.0 wheel on this disk), requirements-nodeps.lock the few whose metadata conflicts with it (installed
@@ -59,3 +59,7 @@ bench-learning: $(BIN)/.installed system
 # does a DAgger round improve it? (after bench-learning, from its checkpoint nearest 40 % success)
 bench-dagger: $(BIN)/.installed system
 	$(BIN)/python -m bench.dagger --home $(LEARNING_HOME)
+
+# ABC-VLA's three connectors on the same data, seeds and CPU budget (about 30 min at the defaults)
+bench-vla: $(BIN)/.installed system
+	$(BIN)/python -m bench.vla_connectors

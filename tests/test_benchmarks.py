@@ -3,10 +3,9 @@
 from abc_core.models.policy import ABCPolicy
 from abc_core.train.checkpoint import load_checkpoint
 from bench import eval as bench_eval
-from bench import privileged
+from bench import privileged, vla_connectors
 from bench import robot as bench_robot
 from bench import train as bench_train
-from bench import vla_connectors
 
 
 def test_each_benchmark_builds_its_policies(tmp_path):

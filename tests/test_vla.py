@@ -123,16 +123,22 @@ def test_fast_tokens_round_trip_within_the_rounding_and_compress():
     train, held_out = smooth_chunks(400), smooth_chunks(20, seed=1)
     tokenizer = FastTokenizer.train(train, vocab_size=512, scale=10.0)
     assert tokenizer.vocab_size <= 512
+    q01, q99 = np.percentile(train.reshape(-1, 14), [1, 99], axis=0)  # FAST's rescaling: these go to −1 and 1
+    assert np.allclose(tokenizer.center, (q01 + q99) / 2) and np.allclose(tokenizer.half_range, (q99 - q01) / 2)
     tokens = tokenizer.encode(held_out)
     assert all(sum(len(tokenizer.bpe.id_to_token(t)) for t in row) == 30 * 14 for row in tokens)  # none dropped
     decoded = tokenizer.decode(tokens)
-    # each coefficient is off by at most 0.5 / scale; the orthonormal DCT keeps that per dimension's chunk
-    error = np.sqrt(((decoded - held_out) ** 2).sum(axis=1))
-    assert error.max() <= 0.5 / 10.0 * np.sqrt(30) + 1e-9
-    assert np.sqrt(np.mean((decoded - held_out) ** 2)) < 1.2 / (10.0 * np.sqrt(12))  # uniform rounding's RMS
+    # each coefficient is off by at most 0.5 / scale (rescaled units); the orthonormal DCT keeps that per
+    # dimension's chunk
+    error = np.sqrt(((decoded - held_out) ** 2).sum(axis=1))  # (N, A)
+    assert (error <= 0.5 / 10.0 * np.sqrt(30) * tokenizer.half_range + 1e-9).all()
+    rms = np.sqrt(np.mean(((decoded - held_out) / tokenizer.half_range) ** 2))
+    assert rms < 1.2 / (10.0 * np.sqrt(12))  # uniform rounding's
     assert np.mean([len(t) for t in tokens]) < 30 * 14 / 2  # BPE merges the sparse high frequencies
-    assert FastTokenizer.coefficients(held_out, 10.0)[:, 14:].std() < FastTokenizer.coefficients(
-        held_out, 10.0)[:, :14].std()  # energy in the low frequencies, which come first
+    coefficients = tokenizer.coefficients(held_out)
+    assert coefficients[:, 14:].std() < coefficients[:, :14].std()  # energy in the low frequencies, read first
+    far = tokenizer.decode(tokenizer.encode(held_out * 100))  # far beyond the alphabet: clipped, not dropped
+    assert far.shape == held_out.shape and np.isfinite(far).all()
 
 
 def test_fast_tokenizer_file_round_trip_and_bad_files(tmp_path):
@@ -145,8 +151,10 @@ def test_fast_tokenizer_file_round_trip_and_bad_files(tmp_path):
         FastTokenizer.load(tmp_path / "bad.json")
     with pytest.raises(ValueError, match=r"expected chunks of shape \(N, 30, 14\)"):
         tokenizer.encode(np.zeros((1, 10, 14)))
-    with pytest.raises(ValueError, match="vocab_size 8 is smaller"):
-        FastTokenizer.train(smooth_chunks(100), vocab_size=8)
+    with pytest.raises(ValueError, match="vocab_size 4 leaves no room"):
+        FastTokenizer.train(smooth_chunks(100), vocab_size=4)
+    narrow = FastTokenizer.train(smooth_chunks(100), vocab_size=64)  # the alphabet narrowed to half of it
+    assert narrow.high - narrow.low + 1 == 32 and narrow.decode(narrow.encode(chunks)).shape == chunks.shape
 
 
 def test_a_local_vlm_folder_round_trips(tmp_path):

@@ -1,10 +1,13 @@
-"""FAST action tokens (Pertsch et al., 2025), for ABC-VLA's `xattn-fast` connector: a normalized action chunk
-(T, A) becomes the DCT of each dimension over the chunk, scaled and rounded to integers, read frequency by
-frequency (every dimension's lowest frequency first), and a byte-pair encoding trained on the training set's
-chunks compresses that integer sequence into a few tokens. Decoding inverts each step; the only loss is the
-rounding (at most 0.5 / scale per coefficient).
+"""FAST action tokens (Pertsch et al., 2025), for ABC-VLA's `xattn-fast` connector. A normalized action chunk
+(T, A) is rescaled per dimension so that the training chunks' 1st and 99th percentiles fall at −1 and 1 (as FAST
+does; nothing is clipped there), then each dimension's orthonormal DCT over the chunk is scaled and rounded to
+integers, read frequency by frequency (every dimension's lowest frequency first), and a byte-pair encoding
+trained on the training set's chunks compresses that integer sequence into a few tokens. Decoding inverts each
+step; the only loss is the rounding (at most 0.5 / scale per coefficient, in the rescaled units) and a
+coefficient beyond the alphabet's range, which is clipped to its end.
 
-Saved as one JSON file: the trained BPE (the `tokenizers` library's format) and the chunk's shape and scale."""
+Saved as one JSON file: the trained BPE (the `tokenizers` library's format), the rescaling, the chunk's shape and
+the coefficient range."""
 
 from __future__ import annotations
 
@@ -22,19 +25,25 @@ OFFSET = 0x100
 
 
 class FastTokenizer:
-    def __init__(self, bpe, chunk: int, action_dim: int, scale: float, low: int, high: int):
-        self.bpe, self.chunk, self.action_dim, self.scale = bpe, chunk, action_dim, scale
+    def __init__(self, bpe, center: list[float], half_range: list[float], scale: float, low: int, high: int,
+                 chunk: int):
+        self.bpe, self.scale, self.chunk = bpe, scale, chunk
+        self.center, self.half_range = np.asarray(center, float), np.asarray(half_range, float)
         self.low, self.high = low, high  #: the coefficient range the alphabet covers (wider ones are clipped)
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.center)
 
     @property
     def vocab_size(self) -> int:
         return self.bpe.get_vocab_size()
 
     # -- coefficients ------------------------------------------------------------------------------------------
-    @staticmethod
-    def coefficients(chunks: np.ndarray, scale: float) -> np.ndarray:
+    def coefficients(self, chunks: np.ndarray) -> np.ndarray:
         """(N, T, A) -> (N, T·A) integers, frequency-major."""
-        c = np.rint(dct(np.asarray(chunks, dtype=np.float64), axis=1, norm="ortho") * scale).astype(np.int64)
+        scaled = (np.asarray(chunks, dtype=np.float64) - self.center) / self.half_range
+        c = np.rint(dct(scaled, axis=1, norm="ortho") * self.scale).astype(np.int64)
         return c.reshape(len(c), -1)
 
     def _text(self, coefficients: np.ndarray) -> str:
@@ -44,27 +53,34 @@ class FastTokenizer:
     # -- training ----------------------------------------------------------------------------------------------
     @classmethod
     def train(cls, chunks: np.ndarray, vocab_size: int = 1024, scale: float = 10.0) -> FastTokenizer:
-        """A tokenizer for chunks like `chunks` (N, T, A): the BPE is trained on their coefficient sequences. The
-        alphabet spans every coefficient seen and a quarter of that range on either side (a coefficient beyond is
-        clipped to its end); the merges grow the vocabulary up to `vocab_size`."""
+        """A tokenizer for chunks like `chunks` (N, T, A): the rescaling from their percentiles, the BPE's merges
+        (up to `vocab_size` tokens) from their coefficient sequences. The alphabet spans the coefficients seen and a
+        quarter of that range on either side, at most half the vocabulary around their median (a coefficient
+        beyond is clipped to the end)."""
         from tokenizers import Tokenizer, models, trainers
 
-        chunks = np.asarray(chunks)
+        chunks = np.asarray(chunks, dtype=np.float64)
         if chunks.ndim != 3 or not len(chunks):
             raise ValueError(f"FAST tokenizer: expected chunks of shape (N, T, A), got {chunks.shape}")
-        coefficients = cls.coefficients(chunks, scale)
+        q01, q99 = np.percentile(chunks.reshape(-1, chunks.shape[2]), [1, 99], axis=0)
+        half = (q99 - q01) / 2
+        tokenizer = cls(None, ((q01 + q99) / 2).tolist(), np.where(half > 1e-6, half, 1.0).tolist(), scale, 0, 0,
+                        chunks.shape[1])
+        coefficients = tokenizer.coefficients(chunks)
         low, high = int(coefficients.min()), int(coefficients.max())
-        margin = (high - low) // 4  # room for chunks a little beyond the training set's; further ones are clipped
+        margin = (high - low) // 4
         low, high = low - margin, high + margin
+        if high - low + 1 > vocab_size // 2:  # outliers: the alphabet keeps half the vocabulary for merges
+            middle, keep = int(np.median(coefficients)), vocab_size // 2
+            low, high = middle - keep // 2, middle - keep // 2 + keep - 1
+        if high - low < 2:
+            raise ValueError(f"FAST tokenizer: vocab_size {vocab_size} leaves no room for the coefficients' values")
+        tokenizer.low, tokenizer.high = low, high
         alphabet = [chr(OFFSET + v) for v in range(high - low + 1)]
-        if vocab_size < len(alphabet):
-            raise ValueError(f"FAST tokenizer: vocab_size {vocab_size} is smaller than the {len(alphabet)} "
-                             "coefficient values of the data (raise it, or lower the scale)")
-        bpe = Tokenizer(models.BPE())
+        tokenizer.bpe = Tokenizer(models.BPE())
         trainer = trainers.BpeTrainer(vocab_size=vocab_size, initial_alphabet=alphabet, show_progress=False,
                                       limit_alphabet=len(alphabet), special_tokens=[])
-        tokenizer = cls(bpe, chunks.shape[1], chunks.shape[2], scale, low, high)
-        bpe.train_from_iterator([tokenizer._text(row) for row in coefficients], trainer=trainer)
+        tokenizer.bpe.train_from_iterator([tokenizer._text(row) for row in coefficients], trainer=trainer)
         return tokenizer
 
     # -- encode / decode ---------------------------------------------------------------------------------------
@@ -74,7 +90,7 @@ class FastTokenizer:
         if chunks.shape[1:] != (self.chunk, self.action_dim):
             raise ValueError(f"FAST tokenizer: expected chunks of shape (N, {self.chunk}, {self.action_dim}), got "
                              f"{chunks.shape}")
-        texts = [self._text(row) for row in self.coefficients(chunks, self.scale)]
+        texts = [self._text(row) for row in self.coefficients(chunks)]
         return [e.ids for e in self.bpe.encode_batch(texts)]
 
     def decode(self, tokens: list[list[int]]) -> np.ndarray:
@@ -85,13 +101,14 @@ class FastTokenizer:
             text = "".join(self.bpe.id_to_token(t) or "" for t in ids)
             values = np.array([ord(ch) - OFFSET + self.low for ch in text], dtype=np.float64)[: out.shape[1]]
             out[i, : len(values)] = values
-        return idct(out.reshape(-1, self.chunk, self.action_dim) / self.scale, axis=1, norm="ortho")
+        scaled = idct(out.reshape(-1, self.chunk, self.action_dim) / self.scale, axis=1, norm="ortho")
+        return scaled * self.half_range + self.center
 
     # -- files -------------------------------------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
         path = Path(path)
-        meta = {"chunk": self.chunk, "action_dim": self.action_dim, "scale": self.scale, "low": self.low,
-                "high": self.high, "bpe": json.loads(self.bpe.to_str())}
+        meta = {"center": self.center.tolist(), "half_range": self.half_range.tolist(), "scale": self.scale,
+                "low": self.low, "high": self.high, "chunk": self.chunk, "bpe": json.loads(self.bpe.to_str())}
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", dir=path.parent)
         with os.fdopen(fd, "w") as f:
             json.dump(meta, f)
