@@ -198,6 +198,8 @@ def test_the_paper_shape_on_the_meta_device():
     assert 3.9e9 < split["backbone"] < 4.4e9  # Gemma 3 4B: SigLIP-so400m and the 2560-wide decoder
     assert 40e6 < split["head"] < 50e6  # the DiT head (8 × 512, 8 heads) with the adaln connector
     assert preset("vla-4b").flow_draws == 8 and preset("vla-4b").vla.image_size == 224
+    with pytest.raises(ValueError, match="40 px images make 5 × 5 SigLIP patches"):
+        preset("vla-tiny", vla={"image_size": 40})
 
 
 @pytest.mark.usefixtures("prefect_harness")
@@ -261,16 +263,15 @@ def test_an_images_tokens_see_each_other_and_the_sequence_is_causal_otherwise():
 
 
 def test_a_folder_at_another_image_size_is_resized_to_the_presets(tmp_path):
-    from abc_core.models.vla import tiny_vlm
-
     torch.manual_seed(0)
-    wide = build_policy(preset("vla-tiny", vla={"vlm": tiny_vlm(96), "image_size": 96}))
+    wide = build_policy(preset("vla-tiny", vla={"image_size": 96}))
     folder = save_vlm_folder(wide, tmp_path / "gemma-96")
     loaded = build_policy(preset("vla-tiny", vlm_weights=str(folder))).eval()  # the preset's 64 px
     embeddings = loaded.vlm.vision_tower.embeddings
     assert embeddings.position_embedding.weight.shape[0] == (64 // 8) ** 2  # from 12 × 12 positions to 8 × 8
     corner = wide.vlm.vision_tower.embeddings.position_embedding.weight.view(12, 12, -1)[0, 0]
     assert torch.allclose(embeddings.position_embedding.weight.view(8, 8, -1)[0, 0], corner, atol=0.5)
+    assert wide.vlm.config.vision_config.image_size == 96 and loaded.vlm.config.vision_config.image_size == 64
     assert torch.equal(loaded.vlm.vision_tower.embeddings.patch_embedding.weight,
                        wide.vlm.vision_tower.embeddings.patch_embedding.weight)
     b = batch(1)

@@ -121,13 +121,17 @@ def vla_preset(name: str, conditioning: str | None = None, vlm_weights: str | No
         raise ValueError("--vision-weights and --text-weights are ABC-DiT's encoders: ABC-VLA starts from a VLM "
                          "folder (--vlm-weights)")
     vlm, head, size = VLA_PRESETS[name]
-    vla = VLAConfig(vlm=vlm(), image_size=size)
-    if vlm_weights:
-        folder_config = read_vlm_config(vlm_weights)
-        folder_config["vision_config"]["image_size"] = size
-        vla = replace(vla, vlm=folder_config, vlm_weights=str(vlm_weights), tokenizer="folder")
     overrides = {k: v for k, v in overrides.items() if v is not None}
-    vla = replace(vla, **overrides.pop("vla", {}))
+    vla = VLAConfig(**{"vlm": vlm(), "image_size": size, **overrides.pop("vla", {})})
+    if vlm_weights:
+        vla = replace(vla, vlm=read_vlm_config(vlm_weights), vlm_weights=str(vlm_weights), tokenizer="folder")
+    vision = vla.vlm["vision_config"]
+    vision["image_size"] = vla.image_size  # SigLIP runs at the policy's image size (a folder's is resized to it)
+    side, tokens = vla.image_size // vision["patch_size"], round(vla.vlm["mm_tokens_per_image"] ** 0.5)
+    if side < tokens or side % tokens:
+        raise ValueError(f"{name}: {vla.image_size} px images make {side} × {side} SigLIP patches, which the "
+                         f"projector cannot pool to its {tokens} × {tokens} tokens per image; use an image size "
+                         f"that is a multiple of {vision['patch_size'] * tokens} px")
     return PolicyConfig(**{"preset": name, "family": "vla", "conditioning": conditioning or "adaln", "head": head,
                            "vla": vla, "flow_draws": 8, **overrides})
 
