@@ -21,7 +21,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from abc_core.models.vla import CONNECTORS
+from abc_core.models.policy import VLA_CONNECTORS
 from abc_core.sim import EVAL_SEED
 from bench.learning import TASK, budget_checkpoints, metric, run_references, success, trial_results
 from bench.machine import machine_load, use_workspace
@@ -66,7 +66,7 @@ def main() -> None:
         prompt = catalog.rows("SELECT any_value(prompt) AS p FROM usable_episodes WHERE dataset = ?", [dataset])[0]["p"]
 
         runs = {}
-        for connector in CONNECTORS:
+        for connector in VLA_CONNECTORS:
             t0 = time.perf_counter()
             runs[connector] = pretrain(datasets=[dataset], preset="vla-tiny", conditioning=connector,
                                        run_name=f"vla-{connector}", train=TrainConfig(**{

@@ -12,7 +12,7 @@ def test_each_benchmark_builds_its_policies(tmp_path):
     assert ABCPolicy(bench_train.tiny()).config.conditioning == "adaln"  # the tiny recipe, less the state target
     assert privileged.privileged_policy(1).config.state_dim == 14 + privileged.POSE_DIM
     assert load_checkpoint(bench_eval.untrained_checkpoint(tmp_path)).policy.config.preset == "tiny"
-    assert set(vla_connectors.CONNECTORS) == {"adaln", "xattn", "xattn-fast"}
+    assert vla_connectors.VLA_CONNECTORS == ("adaln", "xattn", "xattn-fast")
     flops = bench_train.vla_flops(1)  # vla-4b on the meta device
     assert 15 < flops["backbone"] < 20 and 0 < flops["head"] < 0.1
     ticks = bench_robot.jitter(60.0, spin=True, busy=False, seconds=0.5)

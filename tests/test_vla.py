@@ -191,7 +191,10 @@ def test_a_folder_missing_a_file_or_of_another_architecture_is_refused(tmp_path)
 
 
 def test_the_paper_shape_on_the_meta_device():
-    from abc_core.models.vla import parameter_split
+    from abc_core.models.policy import VLA_PRESETS
+    from abc_core.models.vla import VLA_SHAPES, parameter_split
+
+    assert set(VLA_SHAPES) == set(VLA_PRESETS)
 
     with torch.device("meta"):
         split = parameter_split(build_policy(preset("vla-4b")))

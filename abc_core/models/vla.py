@@ -38,7 +38,6 @@ from abc_core.models.fast import FastTokenizer
 from abc_core.models.layers import PixelInput
 from abc_core.models.policy import Conditioning, FlowPolicy, PolicyConfig
 
-CONNECTORS = ("adaln", "xattn", "xattn-fast")
 TOKENIZER_DIR = "vlm_tokenizer"  #: where a checkpoint keeps the VLM folder's tokenizer
 #: what a local VLM folder must hold besides its weights
 FOLDER_FILES = ("config.json",)
@@ -104,8 +103,8 @@ def paper_vlm(image_size: int = 224) -> dict:
     return Gemma3Config(text_config=text.to_dict(), vision_config=vision.to_dict(), mm_tokens_per_image=256).to_dict()
 
 
-#: preset -> (the VLM, the head, the image size)
-VLA_PRESETS = {
+#: each of VLA_PRESETS (abc_core.models.policy) -> (the VLM, the head, the image size)
+VLA_SHAPES = {
     "vla-tiny": (lambda: tiny_vlm(64), HeadConfig(64, 2, 4), 64),
     "vla-4b": (lambda: paper_vlm(224), HeadConfig(512, 8, 8), 224),
 }
@@ -115,12 +114,12 @@ def vla_preset(name: str, conditioning: str | None = None, vlm_weights: str | No
                vision_weights: str | None = None, text_weights: str | None = None, **overrides) -> PolicyConfig:
     """The `name` ABC-VLA preset (vla-tiny, vla-4b) with a connector (default adaln) and, given `vlm_weights`, the
     VLM of that local folder in place of the preset's (its config decides the shape)."""
-    if name not in VLA_PRESETS:
-        raise ValueError(f"unknown ABC-VLA preset {name!r}; available: {', '.join(VLA_PRESETS)}")
+    if name not in VLA_SHAPES:
+        raise ValueError(f"unknown ABC-VLA preset {name!r}; available: {', '.join(VLA_SHAPES)}")
     if vision_weights or text_weights:
         raise ValueError("--vision-weights and --text-weights are ABC-DiT's encoders: ABC-VLA starts from a VLM "
                          "folder (--vlm-weights)")
-    vlm, head, size = VLA_PRESETS[name]
+    vlm, head, size = VLA_SHAPES[name]
     overrides = {k: v for k, v in overrides.items() if v is not None}
     vla = VLAConfig(**{"vlm": vlm(), "image_size": size, **overrides.pop("vla", {})})
     if vlm_weights:
@@ -310,8 +309,6 @@ class VLAPolicy(FlowPolicy):
 
         c = self.config = config
         v = c.vla
-        if c.conditioning not in CONNECTORS:
-            raise ValueError(f"connector {c.conditioning!r}: expected one of {', '.join(CONNECTORS)}")
         if vlm is None:  # random weights; Gemma 3 zero-initialises the projector, which would leave images unseen
             vlm = Gemma3Model(gemma3_config(v.vlm))
             projection = vlm.multi_modal_projector.mm_input_projection_weight
