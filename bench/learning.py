@@ -39,6 +39,11 @@ FRACTIONS = (0.25, 0.5, 1.0)
 SECONDS = 25.0  #: sim-time cap of a trial
 
 
+def bottles_task(bottles: int) -> tuple[dict, str, str]:
+    """The bottles task with `bottles` bottles: its options, its sim-eval spec and its dataset's name."""
+    return {"bottles": bottles}, f"{TASK}:bottles={bottles}", f"sim-bottles{bottles}"
+
+
 def pool(workers: int = 2) -> ProcessPoolExecutor:
     return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("forkserver"))
 
@@ -154,8 +159,7 @@ def main() -> None:
     console = Console(width=220)
     load_start = machine_load()
     budget_s = args.cpu_minutes * 60
-    options = {"bottles": args.bottles}
-    spec, dataset = f"{TASK}:bottles={args.bottles}", f"sim-bottles{args.bottles}"
+    options, spec, dataset = bottles_task(args.bottles)
     held_out = list(range(EVAL_SEED, EVAL_SEED + args.trials))
     with tempfile.TemporaryDirectory() as tmp:
         home = args.home or Path(tmp)

@@ -23,7 +23,7 @@ from rich.table import Table
 
 from abc_core.models.policy import VLA_CONNECTORS
 from abc_core.sim import EVAL_SEED
-from bench.learning import TASK, budget_checkpoints, metric, run_references, success, trial_results
+from bench.learning import TASK, bottles_task, budget_checkpoints, metric, run_references, success, trial_results
 from bench.machine import machine_load, use_workspace
 
 #: on a CPU budget of minutes: a short warmup and a cosine decay to the budget's end, at the tiny preset's LR
@@ -44,8 +44,7 @@ def main() -> None:
     console = Console(width=200)
     load_start = machine_load()
     budget_s = args.cpu_minutes * 60
-    options = {"bottles": args.bottles}
-    spec, dataset = f"{TASK}:bottles={args.bottles}", f"sim-bottles{args.bottles}"
+    options, spec, dataset = bottles_task(args.bottles)
     with tempfile.TemporaryDirectory() as tmp:
         home = args.home or Path(tmp)
         use_workspace(home)
