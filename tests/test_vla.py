@@ -89,8 +89,9 @@ def test_xattn_fast_insulates_the_vlm_from_the_head_and_trains_it_on_fast_tokens
         policy.train().loss(b)
 
 
-def test_k_draws_share_one_vlm_pass_and_the_loss_averages_over_them():
-    policy = vla("adaln", flow_draws=4).train()
+@pytest.mark.parametrize("connector", ["adaln", "xattn"])
+def test_k_draws_share_one_vlm_pass_and_the_loss_averages_over_them(connector):
+    policy = vla(connector, flow_draws=4).train()
     calls = []
     policy.vlm.language_model.register_forward_hook(lambda m, args, kwargs, out: calls.append(
         kwargs["inputs_embeds"].shape[0]), with_kwargs=True)

@@ -42,12 +42,16 @@ class CrossAttention(nn.Module):
         self.proj = nn.Linear(dim, dim)
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        b, n, d = x.shape
-        h = self.heads
-        q = self.q(x).view(b, n, h, d // h).transpose(1, 2)
+        """`x` (B·k, N, dim) against `memory` (B, M, memory_dim): rows i·k .. i·k + k − 1 of `x` read memory i
+        (a sample's k flow draws share its memory, whose keys and values are then computed once, not k times)."""
+        rows, n, d = x.shape
+        b, h = memory.shape[0], self.heads
+        if rows % b:
+            raise ValueError(f"{rows} query rows cannot share {b} memories")
+        q = self.q(x).reshape(b, rows // b * n, h, d // h).transpose(1, 2)  # the k draws side by side
         k, v = self.kv(memory).view(b, memory.shape[1], 2, h, d // h).permute(2, 0, 3, 1, 4)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=None if mask is None else mask[:, None, None, :])
-        return self.proj(out.transpose(1, 2).reshape(b, n, d))
+        return self.proj(out.transpose(1, 2).reshape(rows, n, d))
 
 
 class Mlp(nn.Module):

@@ -215,11 +215,9 @@ class Conditioning:
     extra: torch.Tensor | None = None  # what a family's training loss needs from the encoder pass (ABC-VLA: FAST)
 
     def repeat(self, k: int) -> Conditioning:
-        """Each row k times over (a sample's k flow draws share one encoding): what the head reads."""
-        def rows(x):
-            return None if x is None else x.repeat_interleave(k, 0)
-
-        return Conditioning(rows(self.vector), rows(self.memory), memory_mask=rows(self.memory_mask))
+        """What the head reads for k flow draws per sample: the vector k times over; the memory once per sample,
+        which the head's cross-attention shares among that sample's k draws."""
+        return Conditioning(self.vector.repeat_interleave(k, 0), self.memory, memory_mask=self.memory_mask)
 
 
 def compose_prompt(prompt: str, operator: str = "", subtask: str = "") -> str:
