@@ -270,7 +270,6 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
     resumes."""
     from abc_core.models.policy import FAMILIES
     from abc_core.models.policy import preset as model_preset
-    from abc_core.models.vla import read_vlm_config
 
     if model not in FAMILIES:
         fail(f"--model {model}: expected one of {', '.join(FAMILIES)}")
@@ -278,9 +277,7 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
         preset = f"vla-{preset}"
     weights = _mixture(mixture)
     try:  # a bad preset, conditioning or VLM folder is refused here, before a flow run starts
-        if vlm_weights:
-            read_vlm_config(vlm_weights)
-        model_preset(preset, backbone, max_prefix=max_prefix, conditioning=conditioning)
+        model_preset(preset, backbone, max_prefix=max_prefix, conditioning=conditioning, vlm_weights=vlm_weights)
     except ValueError as e:
         fail(str(e))
     from flows.pretrain import pretrain

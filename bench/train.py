@@ -139,42 +139,37 @@ def chunk_seconds(policy, cached: bool, repeats: int = 5, size: int = 96) -> lis
     return times[1:]
 
 
+def training_tflops(policy, backbone, prompt: str) -> dict[str, float]:
+    """Training TFLOPs per sample (3 × forward) of a policy built on the meta device, for one observation of three
+    views at its image size: `backbone(batch)` (what counts as the backbone) and the rest of the loss."""
+    size, chunk = policy.config.image_size, policy.config.chunk
+    batch = {"images": torch.zeros(1, 3, 3, size, size), "state": torch.zeros(1, 14),
+             "actions": torch.zeros(1, chunk, 14), "action_is_pad": torch.zeros(1, chunk, dtype=torch.bool),
+             "prompt": [prompt], "operator_id": [""], "subtask": [""]}
+    with torch.device("cpu"):
+        draws = policy.draw(1)
+    with FlopCounterMode(display=False) as part:
+        backbone(batch)
+    with FlopCounterMode(display=False) as whole:
+        policy.loss(batch, draws)
+    first, total = 3 * part.get_total_flops() / 1e12, 3 * whole.get_total_flops() / 1e12
+    return {"backbone": first, "head": total - first, "total": total}
+
+
 def flops(name: str) -> dict[str, float]:
-    """Training TFLOPs per sample (3 × forward) for the backbone on three 224 px views and for the rest."""
+    """ABC-DiT: the vision backbone on three 224 px views, and the rest."""
     with torch.device("meta"):
         policy = ABCPolicy(sized(name))
-        size = policy.config.image_size
-        images = torch.zeros(1, 3, 3, size, size)
-        batch = {"images": images, "state": torch.zeros(1, 14), "actions": torch.zeros(1, policy.config.chunk, 14),
-                 "action_is_pad": torch.zeros(1, policy.config.chunk, dtype=torch.bool), "prompt": ["a prompt"],
-                 "operator_id": [""], "subtask": [""]}
-        with torch.device("cpu"):
-            draws = policy.draw(1)
-        with FlopCounterMode(display=False) as vision:
-            policy.vision(images.flatten(0, 1))
-        with FlopCounterMode(display=False) as whole:
-            policy.loss(batch, draws)
-    backbone = 3 * vision.get_total_flops() / 1e12
-    total = 3 * whole.get_total_flops() / 1e12
-    return {"backbone": backbone, "head": total - backbone, "total": total}
+        return training_tflops(policy, lambda b: policy.vision(b["images"].flatten(0, 1)), "a prompt")
 
 
 def vla_flops(draws: int) -> dict[str, float]:
-    """vla-4b's training TFLOPs per sample with `draws` flow draws: the VLM's pass (three 224 px views, the proprio
-    token, a prompt) and the rest (connector and head, k times)."""
+    """vla-4b with `draws` flow draws: the VLM's pass (three 224 px views, the proprio token, a prompt), and the
+    rest (connector and head, k times)."""
     with torch.device("meta"):
         policy = build_policy(preset("vla-4b", flow_draws=draws))
-        batch = {"images": torch.zeros(1, 3, 3, 224, 224), "state": torch.zeros(1, 14),
-                 "actions": torch.zeros(1, 30, 14), "action_is_pad": torch.zeros(1, 30, dtype=torch.bool),
-                 "prompt": ["throw the plastic bottles into the bin"], "operator_id": [""], "subtask": [""]}
-        with torch.device("cpu"):
-            draws_ = policy.draw(1)
-        with FlopCounterMode(display=False) as vlm:
-            policy.context(batch["images"], batch["state"], batch["prompt"])
-        with FlopCounterMode(display=False) as whole:
-            policy.loss(batch, draws_)
-    backbone, total = 3 * vlm.get_total_flops() / 1e12, 3 * whole.get_total_flops() / 1e12
-    return {"backbone": backbone, "head": total - backbone, "total": total}
+        return training_tflops(policy, lambda b: policy.context(b["images"], b["state"], b["prompt"]),
+                               "throw the plastic bottles into the bin")
 
 
 def vla_table(refs, norm, steps: int) -> Table:

@@ -357,8 +357,6 @@ class FlowPolicy(nn.Module):
         return x
 
 
-
-
 class ABCPolicy(FlowPolicy):
     def __init__(self, config: PolicyConfig, vision: nn.Module | None = None, text: nn.Module | None = None):
         super().__init__()

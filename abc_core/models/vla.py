@@ -36,11 +36,9 @@ from abc_core.models.dit import ActionHead, HeadConfig
 from abc_core.models.fast import FILE as FAST_FILE
 from abc_core.models.fast import FastTokenizer
 from abc_core.models.layers import PixelInput
-from abc_core.models.policy import Conditioning, FlowPolicy, PolicyConfig
+from abc_core.models.policy import Conditioning, FlowPolicy, PolicyConfig, count_parameters
 
 TOKENIZER_DIR = "vlm_tokenizer"  #: where a checkpoint keeps the VLM folder's tokenizer
-#: what a local VLM folder must hold besides its weights
-FOLDER_FILES = ("config.json",)
 SIGLIP_MEAN = SIGLIP_STD = (0.5, 0.5, 0.5)
 
 
@@ -71,7 +69,7 @@ def gemma3_config(vlm: dict):
     return config
 
 
-def tiny_vlm(image_size: int = 64) -> dict:
+def tiny_vlm() -> dict:
     """A Gemma 3 a few layers deep and narrow, for tests and CPU runs: SigLIP on 8-pixel patches pooled to 16
     tokens per image, a 2-layer decoder 128 wide over the byte tokenizer's 259 ids."""
     from transformers import Gemma3Config, Gemma3TextConfig, SiglipVisionConfig
@@ -81,14 +79,14 @@ def tiny_vlm(image_size: int = 64) -> dict:
                             sliding_window=128, layer_types=["sliding_attention", "full_attention"],
                             max_position_embeddings=1024, pad_token_id=0, bos_token_id=1, eos_token_id=2)
     vision = SiglipVisionConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=2,
-                                image_size=image_size, patch_size=8, vision_use_head=False)
+                                image_size=64, patch_size=8, vision_use_head=False)
     return Gemma3Config(text_config=text.to_dict(), vision_config=vision.to_dict(), mm_tokens_per_image=16,
                         image_token_index=BYTE_VOCAB - 1).to_dict()
 
 
-def paper_vlm(image_size: int = 224) -> dict:
+def paper_vlm() -> dict:
     """Gemma 3 4B's shape (google/gemma-3-4b's config): a 34-layer decoder 2560 wide (5 sliding-window layers to
-    each global one), and SigLIP-so400m on 14-pixel patches, here at `image_size`: 256 tokens per image at 224."""
+    each global one), and SigLIP-so400m on 14-pixel patches, here at 224 px: 256 tokens per image."""
     from transformers import Gemma3Config, Gemma3TextConfig, SiglipVisionConfig
 
     text = Gemma3TextConfig(vocab_size=262_208, hidden_size=2560, intermediate_size=10_240, num_hidden_layers=34,
@@ -99,14 +97,14 @@ def paper_vlm(image_size: int = 224) -> dict:
                                              "full_attention": {"rope_type": "linear", "factor": 8.0,
                                                                 "rope_theta": 1_000_000.0}})
     vision = SiglipVisionConfig(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27,
-                                num_attention_heads=16, image_size=image_size, patch_size=14, vision_use_head=False)
+                                num_attention_heads=16, image_size=224, patch_size=14, vision_use_head=False)
     return Gemma3Config(text_config=text.to_dict(), vision_config=vision.to_dict(), mm_tokens_per_image=256).to_dict()
 
 
-#: each of VLA_PRESETS (abc_core.models.policy) -> (the VLM, the head, the image size)
+#: each of VLA_PRESETS (abc_core.models.policy) -> (its VLM, whose SigLIP image size is the preset's, its head)
 VLA_SHAPES = {
-    "vla-tiny": (lambda: tiny_vlm(64), HeadConfig(64, 2, 4), 64),
-    "vla-4b": (lambda: paper_vlm(224), HeadConfig(512, 8, 8), 224),
+    "vla-tiny": (tiny_vlm, HeadConfig(64, 2, 4)),
+    "vla-4b": (paper_vlm, HeadConfig(512, 8, 8)),
 }
 
 
@@ -119,9 +117,10 @@ def vla_preset(name: str, conditioning: str | None = None, vlm_weights: str | No
     if vision_weights or text_weights:
         raise ValueError("--vision-weights and --text-weights are ABC-DiT's encoders: ABC-VLA starts from a VLM "
                          "folder (--vlm-weights)")
-    vlm, head, size = VLA_SHAPES[name]
+    shape, head = VLA_SHAPES[name]
+    vlm = shape()
     overrides = {k: v for k, v in overrides.items() if v is not None}
-    vla = VLAConfig(**{"vlm": vlm(), "image_size": size, **overrides.pop("vla", {})})
+    vla = VLAConfig(**{"vlm": vlm, "image_size": vlm["vision_config"]["image_size"], **overrides.pop("vla", {})})
     if vlm_weights:
         vla = replace(vla, vlm=read_vlm_config(vlm_weights), vlm_weights=str(vlm_weights), tokenizer="folder")
     vision = vla.vlm["vision_config"]
@@ -143,7 +142,7 @@ def read_vlm_config(folder: str | Path) -> dict:
     if not folder.is_dir():
         raise VLMWeightsError(f"{folder}: no such VLM folder (expected a local Hugging Face folder: config.json, "
                               "*.safetensors, tokenizer files)")
-    missing = [name for name in FOLDER_FILES if not (folder / name).is_file()]
+    missing = [] if (folder / "config.json").is_file() else ["config.json"]
     if not any(folder.glob("*.safetensors")):
         missing.append("*.safetensors")
     if not any((folder / name).is_file() for name in ("tokenizer.json", "tokenizer.model")):
@@ -418,9 +417,9 @@ class VLAPolicy(FlowPolicy):
     @staticmethod
     def fast_loss(logits: torch.Tensor, fast_ids: list[list[int]]) -> torch.Tensor:
         """Next-token cross-entropy of each sample's FAST tokens (and their end), padding left out."""
+        ids, real = padded(fast_ids, logits.device)
         target = torch.full(logits.shape[:2], -100, dtype=torch.long, device=logits.device)
-        for i, row in enumerate(fast_ids):
-            target[i, : len(row)] = torch.tensor(row, device=logits.device)
+        target[:, : ids.shape[1]] = ids.masked_fill(~real, -100)
         return F.cross_entropy(logits.flatten(0, 1).float(), target.flatten(), ignore_index=-100)
 
     @torch.no_grad()
@@ -466,10 +465,9 @@ def build_vla(config: PolicyConfig, checkpoint_dir: str | None = None) -> VLAPol
 
 def parameter_split(policy: VLAPolicy) -> dict[str, int]:
     """Parameters by part: SigLIP (with the projector), the decoder, and the head with its connector."""
-    count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
-    vision = count(policy.vlm.vision_tower) + count(policy.vlm.multi_modal_projector)
-    decoder = count(policy.vlm.language_model)
-    total = count(policy)
+    vision = count_parameters(policy.vlm.vision_tower) + count_parameters(policy.vlm.multi_modal_projector)
+    decoder = count_parameters(policy.vlm.language_model)
+    total = count_parameters(policy)
     return {"vision": vision, "decoder": decoder, "backbone": vision + decoder, "head": total - vision - decoder,
             "total": total}
 
