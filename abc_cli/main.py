@@ -257,6 +257,9 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
                   None, "--conditioning", "--connector", help="ABC-DiT: xattn, adaln or both; ABC-VLA's connector: "
                   "adaln, xattn or xattn-fast (default: the preset's)"),
               max_prefix: int = typer.Option(7, "--max-prefix", help="training-time RTC prefix 0..N"),
+              action_space: str | None = typer.Option(
+                  None, "--action-space", help="joint (ABC's joint targets) or tool (tool-point poses, inverse "
+                  "kinematics when run); default: the preset's"),
               vision_weights: str | None = typer.Option(None, "--vision-weights", help="DINOv3/CLIP weights file"),
               text_weights: str | None = typer.Option(None, "--text-weights", help="CLIP folder (HF layout)"),
               vlm_weights: str | None = typer.Option(None, "--vlm-weights", help="ABC-VLA: a local Gemma 3 folder "
@@ -277,7 +280,8 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
         preset = f"vla-{preset}"
     weights = _mixture(mixture)
     try:  # a bad preset, conditioning or VLM folder is refused here, before a flow run starts
-        model_preset(preset, backbone, max_prefix=max_prefix, conditioning=conditioning, vlm_weights=vlm_weights)
+        model_preset(preset, backbone, max_prefix=max_prefix, conditioning=conditioning, vlm_weights=vlm_weights,
+                     action_space=action_space)
     except ValueError as e:
         fail(str(e))
     from flows.pretrain import pretrain
@@ -285,7 +289,7 @@ def train_cmd(dataset: list[str] = typer.Option([], "--dataset", "-d", help="dat
     try:
         summary = pretrain(dataset or None, where, weights, preset, backbone, conditioning, max_prefix,
                            vision_weights, text_weights, nproc, run_name, train=train, data_of=data_of,
-                           vlm_weights=vlm_weights)
+                           vlm_weights=vlm_weights, policy={"action_space": action_space} if action_space else None)
     except ValueError as e:
         fail(str(e))
     console.print(summary)

@@ -167,6 +167,7 @@ def main() -> None:
         from abc_core.data.dataset import EpisodeRef
         from abc_core.data.norm import compute_norm_stats
         from abc_core.sim.demos import generate
+        from abc_core.sim.tool_space import in_space, widths
         from abc_core.train import TrainConfig
         from abc_core.video.cache import CacheEpisode
         from abc_core.workspace import Workspace
@@ -191,10 +192,12 @@ def main() -> None:
         ablation = None
         if args.privileged:  # on the second core, while the image policy trains on the first
             episodes = [EpisodeRef(**r) for r in catalog.select_episodes(datasets=[dataset], split="train")]
-            norm = compute_norm_stats(CacheEpisode(e.cache_uri).states_actions() for e in episodes)
+            space = args.policy.get("action_space", "joint")
+            norm = compute_norm_stats((in_space(CacheEpisode(e.cache_uri).states_actions(), space)
+                                       for e in episodes), state_dim=widths(space)[0])
             workers = pool(1)
             ablation = workers.submit(privileged.train, episodes, norm, TASK, options, budget_s, (1.0,),
-                                      home / "privileged")
+                                      home / "privileged", overrides=args.policy)
         run = pretrain(datasets=[dataset], run_name=args.run_name or f"learning-{args.bottles}",
                        backbone=args.backbone, policy=args.policy, train=TrainConfig(**{
                            "steps": 10 ** 7, "cpu_budget_s": budget_s, "eval_every": 250, "checkpoint_every": 250,

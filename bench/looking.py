@@ -19,6 +19,7 @@ from rich.console import Console
 from rich.table import Table
 
 from abc_core import layout
+from abc_core.eval.runner import policy_state, to_joints
 from abc_core.eval.sim import ExpertPolicy
 from abc_core.models.policy import compose_prompt
 from abc_core.sim import EVAL_SEED
@@ -51,10 +52,11 @@ def first_chunk_arms(loaded, views: dict[str, np.ndarray], state: np.ndarray, pr
     images = np.stack([cv2.resize(views[r], (size, size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
                        for r in layout.CAMERA_ROLES])
     images = torch.from_numpy(images[None]).repeat(draws, 1, 1, 1, 1)
-    normalized = torch.from_numpy(norm.state.normalize(state).astype(np.float32))[None].repeat(draws, 1)
-    cond = policy.encode(images, normalized, [compose_prompt(prompt)] * draws)
+    space = policy.config.action_space
+    normalized = norm.state.normalize(policy_state(space, state)).astype(np.float32)
+    cond = policy.encode(images, torch.from_numpy(normalized)[None].repeat(draws, 1), [compose_prompt(prompt)] * draws)
     chunks = policy.sample(cond, generator=torch.Generator().manual_seed(0)).numpy()
-    return "".join(arm(norm.actions.unnormalize(c), state) for c in chunks)
+    return "".join(arm(to_joints(space, norm.actions.unnormalize(c), state), state) for c in chunks)
 
 
 def main() -> None:

@@ -68,9 +68,11 @@ class Blindfold(nn.Module):
         return tokens[:, 0], tokens
 
 
-def privileged_policy(bottles: int) -> ABCPolicy:
+def privileged_policy(bottles: int, overrides: dict | None = None) -> ABCPolicy:
+    """The tiny preset (with `overrides`, fields of its PolicyConfig) on blank images and the bottles' poses."""
     # no images: no environment state to regress from them
-    config = replace(preset("tiny", aux_state_weight=0.0), state_dim=layout.DIM + POSE_DIM * bottles,
+    base = preset("tiny", **{**(overrides or {}), "aux_state_weight": 0.0})
+    config = replace(base, state_dim=base.state_dim + POSE_DIM * bottles,
                      vision=ViTConfig(image_size=BLANK, patch=BLANK, width=64, depth=1, heads=1))
     return ABCPolicy(config, vision=Blindfold(64))
 
@@ -99,21 +101,26 @@ class PrivilegedPolicy:
 
 
 def train(episodes: list[EpisodeRef], norm: NormStats, task: str, options: dict, budget_s: float,
-          fractions: tuple[float, ...], out: Path, batch_size: int = 64, lr: float = 1e-3, seed: int = 0) -> list[dict]:
+          fractions: tuple[float, ...], out: Path, batch_size: int = 64, lr: float = 1e-3, seed: int = 0,
+          overrides: dict | None = None) -> list[dict]:
     """Train until `budget_s` of CPU time (one thread), saving the moving average at each fraction of the budget;
-    returns [{"path", "cpu_s", "step", "loss"}]."""
+    `overrides` are fields of the policy's config, and `norm` is in its action space. Returns [{"path", "cpu_s",
+    "step", "loss"}]."""
+    policy = privileged_policy(1, overrides)  # the bottles' count is read below; this checks the overrides first
+    action_space = policy.config.action_space
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     poses = {e.episode_id: start_pose(task, episode_seed(e.episode_id), options) for e in episodes}
     bottles = len(next(iter(poses.values()))) // POSE_DIM
     full = with_pose(norm, np.stack(list(poses.values())))  # what the runner normalizes observed states with
-    normalized = {k: torch.from_numpy(full.state.normalize(np.concatenate([np.zeros(layout.DIM), v]))[layout.DIM:])
-                  .float() for k, v in poses.items()}
-    data = ChunkDataset(episodes, norm, DataConfig(images=False, seed=seed))
+    width = len(norm.state.mean)
+    normalized = {k: torch.from_numpy(full.state.normalize(np.concatenate([np.zeros(width), v]))[width:]).float()
+                  for k, v in poses.items()}
+    data = ChunkDataset(episodes, norm, DataConfig(images=False, seed=seed, action_space=action_space))
     sampler = torch.utils.data.RandomSampler(data, replacement=True, num_samples=10 ** 9,
                                              generator=torch.Generator().manual_seed(seed))
     batches = iter(make_loader(data, batch_size=batch_size, sampler=sampler))
-    policy = privileged_policy(bottles)
+    policy = privileged_policy(bottles, overrides)
     policy.text.requires_grad_(False)  # its prompt embeddings are then cached, as the image policy's recipe does
     ema = torch.optim.swa_utils.AveragedModel(policy, multi_avg_fn=ema_average(0.995))
     optimizer = torch.optim.AdamW(policy.parameters(), lr=lr, betas=(0.9, 0.95), weight_decay=0.01)
@@ -137,7 +144,8 @@ def train(episodes: list[EpisodeRef], norm: NormStats, task: str, options: dict,
         step += 1
         if used >= fractions[len(saved)] * budget_s:
             path = out / f"privileged_{len(saved)}.pt"
-            torch.save({"weights": ema.module.state_dict(), "norm": full.to_json(), "bottles": bottles}, path)
+            torch.save({"weights": ema.module.state_dict(), "norm": full.to_json(), "bottles": bottles,
+                        "overrides": overrides or {}}, path)
             saved.append({"path": str(path), "cpu_s": used, "step": step, "loss": loss.item()})
     return saved
 
@@ -145,7 +153,7 @@ def train(episodes: list[EpisodeRef], norm: NormStats, task: str, options: dict,
 def load(path: str, prompt: str, env: SimEnv, seed: int) -> PrivilegedPolicy:
     """A saved privileged policy, run on `env` (already reset) by the chunking runner."""
     state = torch.load(path, weights_only=False)
-    policy = privileged_policy(state["bottles"])
+    policy = privileged_policy(state["bottles"], state.get("overrides"))
     policy.load_state_dict(state["weights"])
     ns = state["norm"]["norm_stats"]
     norm = NormStats(Stats.from_json(ns["state"]), Stats.from_json(ns["actions"]))

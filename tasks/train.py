@@ -23,6 +23,7 @@ from prefect.cache_policies import NONE
 from abc_core.data.dataset import EpisodeRef
 from abc_core.data.norm import compute_norm_stats
 from abc_core.models.policy import PolicyConfig
+from abc_core.sim.tool_space import in_space, widths
 from abc_core.train import TrainConfig, TrainJob, train
 from abc_core.train.checkpoint import read_policy_config
 from abc_core.video.cache import CacheEpisode
@@ -85,16 +86,17 @@ def recorded_training_data(run_id: str) -> dict:
 
 
 @task(name="norm-stats", cache_policy=NONE)
-def run_norm_stats(run_dir: str, train_rows: list[dict], parent_path: str | None) -> str:
-    """The run's norm_stats.json: over its train episodes' windows, or its parent's (a continued policy keeps its
-    normalization). Fixed for the run: a resumed run keeps the stats it started with."""
+def run_norm_stats(run_dir: str, train_rows: list[dict], parent_path: str | None, action_space: str = "joint") -> str:
+    """The run's norm_stats.json: over its train episodes' windows in the policy's action space, or its parent's (a
+    continued policy keeps its normalization). Fixed for the run: a resumed run keeps the stats it started with."""
     path = Path(run_dir) / "norm_stats.json"
     if not path.is_file():
         if parent_path:
             text = (Path(parent_path) / "norm_stats.json").read_text()
         else:
-            text = json.dumps(compute_norm_stats(CacheEpisode(r["cache_uri"]).states_actions()[
-                r.get("start", 0):r.get("stop")] for r in train_rows).to_json())
+            text = json.dumps(compute_norm_stats((in_space(CacheEpisode(r["cache_uri"]).states_actions()[
+                r.get("start", 0):r.get("stop")], action_space) for r in train_rows),
+                state_dim=widths(action_space)[0]).to_json())
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(text)
@@ -138,7 +140,7 @@ def run_training(kind: str, run_id: str, policy: PolicyConfig, config: TrainConf
     ws = Workspace.from_env().create()
     run_dir = str(ws.run_dir(run_id))
     Catalog(ws.catalog_path).record_run_episodes(run_id, data)  # what it selected, kept whatever is edited later
-    norm_stats = run_norm_stats(run_dir, data["train"], parent.path if parent else None)
+    norm_stats = run_norm_stats(run_dir, data["train"], parent.path if parent else None, policy.action_space)
     job = TrainJob(run_id=run_id, run_dir=run_dir, policy=policy, train=config,
                    train_episodes=[EpisodeRef(**r) for r in data["train"]],
                    val_episodes=[EpisodeRef(**r) for r in data["val"]], norm_stats=norm_stats, kind=kind,

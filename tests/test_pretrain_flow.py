@@ -1,11 +1,15 @@
 """The pretrain flow through a real Prefect harness on a prepared catalog: SQL selection, checkpoints in the
 catalog, artifacts, and a rerun that resumes instead of training again."""
 
+import json
+from pathlib import Path
+
 import pytest
 from typer.testing import CliRunner
 
 from abc_cli.main import app
 from abc_core.formats import synthetic
+from abc_core.train.checkpoint import read_policy_config
 from catalog import Catalog
 
 pytestmark = pytest.mark.usefixtures("prefect_harness")
@@ -35,6 +39,10 @@ def test_pretrain_selects_by_sql_trains_and_resumes(workspace, tmp_path):
     assert catalog.checkpoint(summary["last"])["conditioning"] == "adaln"  # the tiny preset's
     xattn = pretrain(datasets=["demo"], train=tiny, policy={"conditioning": "xattn"})  # a field the flow also takes
     assert catalog.checkpoint(xattn["last"])["conditioning"] == "xattn" and xattn["run_id"] != summary["run_id"]
+    tool = pretrain(datasets=["demo"], train=tiny, policy={"action_space": "tool"})  # tool-point actions
+    stats = json.loads((workspace.runs_dir / tool["run_id"] / "norm_stats.json").read_text())["norm_stats"]
+    assert (len(stats["state"]["mean"]), len(stats["actions"]["mean"])) == (34, 20)  # the run's own, in its space
+    assert read_policy_config(Path(catalog.checkpoint(tool["last"])["path"])).action_space == "tool"
     selected = catalog.run_episodes(summary["run_id"])
     catalog.drop_episodes(catalog.episode_keys("operator_id = 'op-0'"), "edited after the run", "op-0")
     same = pretrain(data_of=summary["run_id"], train=tiny, run_name="same-data")  # what it drew, before the edit
@@ -72,6 +80,8 @@ def test_train_cli_refuses_bad_parameters_before_any_work(workspace):
     runner = CliRunner()
     result = runner.invoke(app, ["train", "--preset", "XXL"])
     assert result.exit_code == 2 and "preset 'XXL'" in result.output
+    result = runner.invoke(app, ["train", "--action-space", "cartesian"])
+    assert result.exit_code == 2 and "action space 'cartesian'" in result.output
     result = runner.invoke(app, ["train", "--mixture", "a:1"])
     assert result.exit_code == 2 and "--mixture" in result.output
     result = runner.invoke(app, ["finetune", "some-run/step_0000001", "--steps", "0"])

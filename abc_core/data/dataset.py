@@ -18,6 +18,7 @@ from torch.utils.data import DataLoader, Dataset
 from abc_core import layout
 from abc_core.data.augment import AugmentConfig, augment_views
 from abc_core.data.norm import NormStats, Stats, column_stats
+from abc_core.sim.tool_space import in_space, widths
 from abc_core.video.cache import CacheEpisode
 from abc_core.video.reader import POOL
 
@@ -63,10 +64,14 @@ class DataConfig:
     seed: int = 0
     images: bool = True  #: False: state-and-action samples, no video decoded (a privileged-state policy's data)
     frame_memory_gb: float = 0.0  #: keep every decoded frame (at image_size) when the selection fits this; 0: never
+    #: the space states and actions are given in (abc_core.sim.tool_space.ACTION_SPACES): "joint", the cache's
+    #: own; "tool", tool-point poses by forward kinematics, the joints kept in the state
+    action_space: str = "joint"
 
     def __post_init__(self):
         if self.chunk < 1 or self.image_size < 8:
             raise ValueError(f"chunk {self.chunk} and image_size {self.image_size} must be >= 1 and >= 8")
+        widths(self.action_space)
 
 
 def environment_stats(episodes: Sequence[EpisodeRef]) -> Stats | None:
@@ -114,6 +119,10 @@ class ChunkDataset(Dataset):
     def __len__(self) -> int:
         return self._starts[-1]
 
+    @property
+    def state_dim(self) -> int:
+        return widths(self.config.action_space)[0]
+
     def locate(self, index: int) -> tuple[EpisodeRef, int]:
         if not 0 <= index < len(self):
             raise IndexError(f"sample {index} outside [0, {len(self)})")
@@ -121,7 +130,9 @@ class ChunkDataset(Dataset):
         return self.episodes[e], self.episodes[e].start + index - self._starts[e]
 
     def _states_actions(self, ep: EpisodeRef) -> np.ndarray:
-        return _recent(self._arrays, ep.cache_uri, lambda: CacheEpisode(ep.cache_uri).states_actions())
+        """The episode's states and actions in the configured space: (T, state width + action width)."""
+        return _recent(self._arrays, ep.cache_uri,
+                       lambda: in_space(CacheEpisode(ep.cache_uri).states_actions(), self.config.action_space))
 
     def __getitem__(self, index: int) -> dict:
         return self.sample(int(index), epoch=0)
@@ -134,7 +145,7 @@ class ChunkDataset(Dataset):
         end = len(sa) if ep.stop is None else min(ep.stop, len(sa))
         steps = np.arange(k, k + self.config.chunk)
         rows = np.minimum(steps, end - 1)
-        d = layout.DIM
+        d = self.state_dim
         return {
             **(self._images(ep, k, epoch, index) if self.config.images else {}),
             "state": torch.from_numpy(self.norm.state.normalize(sa[k, :d]).astype(np.float32)),
@@ -165,7 +176,7 @@ class ChunkDataset(Dataset):
         for ep in self.episodes:
             sa = self._states_actions(ep)
             end = len(sa) if ep.stop is None else min(ep.stop, len(sa))
-            a = self.norm.actions.normalize(sa[:end, layout.DIM:])
+            a = self.norm.actions.normalize(sa[:end, self.state_dim:])
             k = np.arange(ep.start, ep.start + ep.steps)
             ahead, behind = a[np.minimum(k + horizon, end - 1)], a[np.maximum(k - horizon, 0)]
             scores.append(np.linalg.norm(ahead - 2 * a[np.minimum(k, end - 1)] + behind, axis=1))

@@ -90,9 +90,10 @@ def column_stats(arrays: Iterable[np.ndarray], seed: int = 0) -> tuple[Stats, in
     return Stats(mean, std, q01, q99), count, n
 
 
-def compute_norm_stats(episodes: Iterable[np.ndarray], seed: int = 0) -> NormStats:
-    """Stats over (T, 28) state-action arrays (see `column_stats`)."""
+def compute_norm_stats(episodes: Iterable[np.ndarray], seed: int = 0, state_dim: int = layout.DIM) -> NormStats:
+    """Stats over (T, state_dim + action width) state-action arrays, ABC's (T, 28) by default (see
+    `column_stats`)."""
     s, count, n = column_stats(episodes, seed)
-    d = layout.DIM
+    d = state_dim
     return NormStats(Stats(s.mean[:d], s.std[:d], s.q01[:d], s.q99[:d]),
                      Stats(s.mean[d:], s.std[d:], s.q01[d:], s.q99[d:]), count, n)

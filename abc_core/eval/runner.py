@@ -20,6 +20,7 @@ import torch
 from abc_core import layout
 from abc_core.data.norm import NormStats
 from abc_core.models.policy import ABCPolicy, compose_prompt
+from abc_core.sim.tool_space import tool_space
 
 
 class Robot(Protocol):
@@ -47,12 +48,30 @@ class Timings:
     render: float = 0.0
 
 
+def policy_state(space: str, observed: np.ndarray) -> np.ndarray:
+    """The state a policy acting in `space` reads, for an observed one (the robot's (14,) joints, and whatever a
+    privileged policy appends)."""
+    return np.asarray(observed, np.float64) if space == "joint" else tool_space().state(observed)
+
+
+def to_joints(space: str, actions: np.ndarray, start14: np.ndarray) -> np.ndarray:
+    """(T, 14) joint targets for (T, action width) unnormalized actions in `space`: in tool space each step's
+    inverse kinematics starts from the step before, the first from `start14`."""
+    if space == "joint":
+        return actions
+    out, command = [], np.asarray(start14, np.float64)
+    for action in actions:
+        command = tool_space().joints(action, command)
+        out.append(command)
+    return np.stack(out) if out else np.zeros((0, layout.DIM))
+
+
 @torch.no_grad()
 def sample_chunk(policy: ABCPolicy, norm: NormStats, observation: dict, prompt: str, pinned: np.ndarray | None = None,
                  steps: int = 10, generator: torch.Generator | None = None, device: str = "cpu") -> np.ndarray:
-    """One normalized action chunk (chunk, 14) for an observation ({"images": {role: (H, W, 3) uint8}, "state":
-    (14,)}): the cameras encoded once, then `steps` Euler steps with `pinned` (d, 14), normalized actions already
-    being executed, held as the chunk's first d (inference-time RTC)."""
+    """One normalized action chunk (chunk, action width) for an observation ({"images": {role: (H, W, 3) uint8},
+    "state": (14,)}): the cameras encoded once, then `steps` Euler steps with `pinned` (d, action width), normalized
+    actions already being executed, held as the chunk's first d (inference-time RTC)."""
     size = policy.config.image_size
     views = []
     for role in layout.CAMERA_ROLES:
@@ -61,7 +80,8 @@ def sample_chunk(policy: ABCPolicy, norm: NormStats, observation: dict, prompt: 
             image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
         views.append(image.transpose(2, 0, 1))
     images = torch.from_numpy(np.stack(views)[None]).to(device)
-    state = torch.from_numpy(norm.state.normalize(observation["state"]).astype(np.float32))[None].to(device)
+    state = policy_state(policy.config.action_space, observation["state"])
+    state = torch.from_numpy(norm.state.normalize(state).astype(np.float32))[None].to(device)
     cond = policy.encode(images, state, [prompt])
     prefix = torch.from_numpy(np.asarray(pinned, np.float32)[None]).to(device) if pinned is not None else None
     return policy.sample(cond, prefix, steps=steps, generator=generator)[0].cpu().numpy()
@@ -93,6 +113,7 @@ class ChunkingPolicy:
     def reset(self) -> None:
         self._queue: deque[np.ndarray] = deque()  # normalized actions still to execute
         self._executed = 0
+        self._command: np.ndarray | None = None  # the last joint targets sent (where tool-space IK starts)
         self._generator = torch.Generator().manual_seed(self.seed)
         self.chunks = 0
 
@@ -108,8 +129,13 @@ class ChunkingPolicy:
         """Control comes back from a teleoperator: the next chunk continues from `executed` (d, 14), the last
         actions the robot carried out, pinned as its prefix."""
         self._queue = deque()
-        if executed is not None and self.prefix:
-            self._queue.extend(self.norm.actions.normalize(np.asarray(executed, float))[-self.prefix:])
+        if executed is not None and len(executed):
+            executed = np.asarray(executed, float)
+            self._command = executed[-1]
+            if self.prefix:
+                space = self.policy.config.action_space
+                pinned = executed if space == "joint" else tool_space().poses(executed)
+                self._queue.extend(self.norm.actions.normalize(pinned)[-self.prefix:])
         self._executed = len(self._queue)  # pinned, but already carried out: not to be sent again
 
     def act(self, observation: dict) -> np.ndarray:
@@ -118,7 +144,10 @@ class ChunkingPolicy:
         for _ in range(self._executed):
             self._queue.popleft()
         self._executed = 0
-        return self.norm.actions.unnormalize(self._queue.popleft().astype(np.float64))
+        action = self.norm.actions.unnormalize(self._queue.popleft().astype(np.float64))
+        start = observation["state"][: layout.DIM] if self._command is None else self._command
+        self._command = to_joints(self.policy.config.action_space, action[None], start)[0]
+        return self._command
 
 
 @dataclass

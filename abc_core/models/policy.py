@@ -22,6 +22,7 @@ from abc_core.models.layers import CrossAttention
 from abc_core.models.resnet import RESNET_PRESETS, ResNet, ResNetConfig
 from abc_core.models.text import BuiltinText
 from abc_core.models.vit import VIT_PRESETS, ViT, ViTConfig
+from abc_core.sim.tool_space import widths
 
 if TYPE_CHECKING:
     from abc_core.models.vla import VLAConfig
@@ -49,6 +50,10 @@ class PolicyConfig:
     text_dim: int = 512
     queries_per_image: int = 12
     cameras: int = len(layout.CAMERA_ROLES)
+    #: what the actions are (abc_core.sim.tool_space.ACTION_SPACES): "joint", ABC's joint targets; "tool", each
+    #: tool point's pose and gripper, turned into joint targets by inverse kinematics when run. It sets the widths
+    #: below (tool: the state is the joints and their tool pose, 34; the actions 20)
+    action_space: str = "joint"
     state_dim: int = layout.DIM
     action_dim: int = layout.DIM
     chunk: int = layout.CHUNK
@@ -93,6 +98,12 @@ class PolicyConfig:
                              "folder is vla.vlm_weights)")
         if not 0 <= self.max_prefix < self.chunk:
             raise ValueError(f"max_prefix {self.max_prefix}: expected 0..{self.chunk - 1}")
+        if self.family == "vla" and self.action_space != "joint":
+            raise ValueError(f"action space {self.action_space!r}: ABC-VLA acts in joint space")
+        state_width, action_width = widths(self.action_space)
+        if self.action_dim != action_width or self.state_dim < state_width:
+            raise ValueError(f"action space {self.action_space}: actions are {action_width} wide and the state at "
+                             f"least {state_width}, not {self.action_dim} and {self.state_dim} (preset() sets them)")
         if self.time_alpha <= 0:
             raise ValueError(f"time_alpha {self.time_alpha}: expected > 0")
         if self.flow_draws < 1:
@@ -178,6 +189,8 @@ def preset(name: str, backbone: str | None = None, **overrides) -> PolicyConfig:
         vision = replace(vision, **overrides.pop("vision"))
     recipe = TINY_RECIPE if name == "tiny" else {}
     overrides = {k: v for k, v in overrides.items() if v is not None}
+    state_dim, action_dim = widths(overrides.get("action_space", "joint"))
+    overrides = {"state_dim": state_dim, "action_dim": action_dim, **overrides}
     return replace(PolicyConfig(preset=name, vision=vision, head=HEAD_PRESETS[name], **recipe), **overrides)
 
 

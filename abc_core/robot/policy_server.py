@@ -30,8 +30,9 @@ import torch
 from websockets.sync.server import Server, ServerConnection, serve
 
 from abc_core import layout
-from abc_core.eval.runner import sample_chunk
+from abc_core.eval.runner import sample_chunk, to_joints
 from abc_core.robot import wire
+from abc_core.sim.tool_space import tool_space
 
 log = logging.getLogger("abc.policy_server")
 
@@ -132,7 +133,7 @@ class ServedPolicy:
         c = self.policy.config
         return {
             "policy": f"abc-{c.family}", "checkpoint": str(self.checkpoint), "preset": c.preset,
-            "action_horizon": c.chunk, "action_dim": c.action_dim, "fps": layout.FPS,
+            "action_horizon": c.chunk, "action_dim": layout.DIM, "action_space": c.action_space, "fps": layout.FPS,
             "cameras": list(ROLE_ALIASES), "image_size": c.image_size, "state_names": list(layout.JOINT_NAMES),
             "gripper": "0 closed, 1 open", "default_prompt": self.prompt or "", "euler_steps": self.steps,
             "max_prefix": self.max_prefix,
@@ -143,13 +144,17 @@ class ServedPolicy:
         if prefix is not None and len(prefix) > self.max_prefix:
             raise BadRequest(f"'action_prefix': {len(prefix)} actions, at most {self.max_prefix} fit a "
                              f"{self.policy.config.chunk}-step chunk")
-        pinned = self.norm.actions.normalize(prefix) if prefix is not None else None
+        space = self.policy.config.action_space
         with self._lock, torch.autocast("cuda", torch.bfloat16, enabled=self.bf16):
             t0 = time.perf_counter()
+            pinned = None
+            if prefix is not None:
+                pinned = self.norm.actions.normalize(prefix if space == "joint" else tool_space().poses(prefix))
             chunk = sample_chunk(self.policy, self.norm, observation, prompt, pinned, self.steps, self.generator,
                                  self.device)
+            # served as joint targets whatever the policy's space (tool space: inverse kinematics along the chunk)
+            actions = to_joints(space, self.norm.actions.unnormalize(chunk.astype(np.float64)), observation["state"])
             infer_ms = (time.perf_counter() - t0) * 1000
-        actions = self.norm.actions.unnormalize(chunk.astype(np.float64))
         if prefix is not None:
             actions[: len(prefix)] = prefix  # exactly as sent, not through normalize/unnormalize
         return {"actions": actions.astype(np.float32), "prefix_length": 0 if prefix is None else len(prefix),

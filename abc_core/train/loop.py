@@ -31,7 +31,6 @@ from torch.optim.swa_utils import AveragedModel
 from torch.utils.data import ConcatDataset, DataLoader, Sampler
 from tqdm import tqdm
 
-from abc_core import layout
 from abc_core.data.augment import AugmentConfig
 from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef, environment_stats
 from abc_core.data.labels import label_vocabulary
@@ -41,6 +40,7 @@ from abc_core.models.fast import FastTokenizer
 from abc_core.models.policy import FlowPolicy, build_policy
 from abc_core.models.resnet import ResNet
 from abc_core.plots import pyplot, save_png
+from abc_core.sim.tool_space import dimension_names
 from abc_core.train.checkpoint import EMA_WEIGHTS, latest, load_checkpoint, save_checkpoint, step_dir
 from abc_core.train.config import TrainConfig
 from abc_core.train.job import TrainJob
@@ -437,7 +437,8 @@ class Trainer:
         job = self.job  # with the environment state's width, where the auxiliary target needs it
         self._build()
         norm = NormStats.load(Path(job.norm_stats))
-        idle = [layout.JOINT_NAMES[i] for i in np.flatnonzero(norm.actions.near_constant)]
+        space = self.policy.config.action_space
+        idle = [dimension_names(space)[i] for i in np.flatnonzero(norm.actions.near_constant)]
         if idle and self.main:
             log.warning("%s: action dimensions that barely move in the data (std < %g), normalized at that "
                         "floor and left out of val action error: %s", job.run_id, STD_FLOOR, ", ".join(idle))
@@ -446,10 +447,10 @@ class Trainer:
                    "near_constant_actions": idle}
         size = self.policy.config.image_size
         train_set, sizes, weights = datasets(job.train_episodes, norm, DataConfig(
-            image_size=size, augment=augmentation(cfg), seed=cfg.seed,
-            frame_memory_gb=cfg.frame_memory_gb), job.mixture, environment)
+            image_size=size, augment=augmentation(cfg), seed=cfg.seed, frame_memory_gb=cfg.frame_memory_gb,
+            action_space=space), job.mixture, environment)
         val_set = ChunkDataset(job.val_episodes or job.train_episodes[:1], norm, DataConfig(
-            image_size=size, frame_memory_gb=cfg.frame_memory_gb), environment)
+            image_size=size, frame_memory_gb=cfg.frame_memory_gb, action_space=space), environment)
         applied["frames_in_memory_gb"] = round(sum(p.frame_bytes for p in [*train_set.datasets, val_set]
                                                    if p.keeps_frames) / 2 ** 30, 3)
         stream = BatchStream(sizes, weights, self.micro_batch, self.position, cfg.seed, self.rank, self.world,
