@@ -116,7 +116,8 @@ def train(episodes: list[EpisodeRef], norm: NormStats, task: str, options: dict,
     width = len(norm.state.mean)
     normalized = {k: torch.from_numpy(full.state.normalize(np.concatenate([np.zeros(width), v]))[width:]).float()
                   for k, v in poses.items()}
-    data = ChunkDataset(episodes, norm, DataConfig(images=False, seed=seed, action_space=action_space))
+    data = ChunkDataset(episodes, norm, DataConfig(chunk=policy.config.chunk, images=False, seed=seed,
+                                                   action_space=action_space))
     sampler = torch.utils.data.RandomSampler(data, replacement=True, num_samples=10 ** 9,
                                              generator=torch.Generator().manual_seed(seed))
     batches = iter(make_loader(data, batch_size=batch_size, sampler=sampler))

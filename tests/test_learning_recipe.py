@@ -268,3 +268,9 @@ def test_frames_kept_in_memory_are_the_frames_decoded_and_only_when_the_selectio
             kept.sample(i, 3)
     too_small = replace(config, frame_memory_gb=kept.frame_bytes / 2 ** 30 / 2)
     assert not ChunkDataset(refs, NormStats.load(norm), too_small).keeps_frames  # half of it: decode per sample
+
+
+def test_a_policy_with_a_shorter_chunk_trains_on_chunks_of_its_length(tmp_path, cache):  # noqa: F811
+    spec = job(tmp_path, cache, "short", steps=2, eval_every=2)
+    summary = train(replace(spec, policy=replace(MICRO, chunk=8)), progress=False)
+    assert np.isfinite(summary["metrics"]["val_action_error"]) and np.isfinite(summary["metrics"]["train_loss"])
