@@ -167,7 +167,6 @@ def main() -> None:
         from abc_core.data.dataset import EpisodeRef
         from abc_core.data.norm import compute_norm_stats
         from abc_core.sim.demos import generate
-        from abc_core.sim.tool_space import in_space, widths
         from abc_core.train import TrainConfig
         from abc_core.video.cache import CacheEpisode
         from abc_core.workspace import Workspace
@@ -192,9 +191,8 @@ def main() -> None:
         ablation = None
         if args.privileged:  # on the second core, while the image policy trains on the first
             episodes = [EpisodeRef(**r) for r in catalog.select_episodes(datasets=[dataset], split="train")]
-            space = args.policy.get("action_space", "joint")
-            norm = compute_norm_stats((in_space(CacheEpisode(e.cache_uri).states_actions(), space)
-                                       for e in episodes), state_dim=widths(space)[0])
+            norm = compute_norm_stats((CacheEpisode(e.cache_uri).states_actions() for e in episodes),
+                                      space=args.policy.get("action_space", "joint"))
             workers = pool(1)
             ablation = workers.submit(privileged.train, episodes, norm, TASK, options, budget_s, (1.0,),
                                       home / "privileged", overrides=args.policy)

@@ -106,8 +106,6 @@ def train(episodes: list[EpisodeRef], norm: NormStats, task: str, options: dict,
     """Train until `budget_s` of CPU time (one thread), saving the moving average at each fraction of the budget;
     `overrides` are fields of the policy's config, and `norm` is in its action space. Returns [{"path", "cpu_s",
     "step", "loss"}]."""
-    policy = privileged_policy(1, overrides)  # the bottles' count is read below; this checks the overrides first
-    action_space = policy.config.action_space
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     poses = {e.episode_id: start_pose(task, episode_seed(e.episode_id), options) for e in episodes}
@@ -116,12 +114,12 @@ def train(episodes: list[EpisodeRef], norm: NormStats, task: str, options: dict,
     width = len(norm.state.mean)
     normalized = {k: torch.from_numpy(full.state.normalize(np.concatenate([np.zeros(width), v]))[width:]).float()
                   for k, v in poses.items()}
+    policy = privileged_policy(bottles, overrides)
     data = ChunkDataset(episodes, norm, DataConfig(chunk=policy.config.chunk, images=False, seed=seed,
-                                                   action_space=action_space))
+                                                   action_space=policy.config.action_space))
     sampler = torch.utils.data.RandomSampler(data, replacement=True, num_samples=10 ** 9,
                                              generator=torch.Generator().manual_seed(seed))
     batches = iter(make_loader(data, batch_size=batch_size, sampler=sampler))
-    policy = privileged_policy(bottles, overrides)
     policy.text.requires_grad_(False)  # its prompt embeddings are then cached, as the image policy's recipe does
     ema = torch.optim.swa_utils.AveragedModel(policy, multi_avg_fn=ema_average(0.995))
     optimizer = torch.optim.AdamW(policy.parameters(), lr=lr, betas=(0.9, 0.95), weight_decay=0.01)

@@ -23,7 +23,6 @@ from prefect.cache_policies import NONE
 from abc_core.data.dataset import EpisodeRef
 from abc_core.data.norm import compute_norm_stats
 from abc_core.models.policy import PolicyConfig
-from abc_core.sim.tool_space import in_space, widths
 from abc_core.train import TrainConfig, TrainJob, train
 from abc_core.train.checkpoint import read_policy_config
 from abc_core.video.cache import CacheEpisode
@@ -94,9 +93,8 @@ def run_norm_stats(run_dir: str, train_rows: list[dict], parent_path: str | None
         if parent_path:
             text = (Path(parent_path) / "norm_stats.json").read_text()
         else:
-            text = json.dumps(compute_norm_stats((in_space(CacheEpisode(r["cache_uri"]).states_actions()[
-                r.get("start", 0):r.get("stop")], action_space) for r in train_rows),
-                state_dim=widths(action_space)[0]).to_json())
+            text = json.dumps(compute_norm_stats((CacheEpisode(r["cache_uri"]).states_actions()[
+                r.get("start", 0):r.get("stop")] for r in train_rows), space=action_space).to_json())
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(text)

@@ -15,7 +15,7 @@ from abc_core.eval.runner import ChunkingPolicy, to_joints
 from abc_core.models.policy import preset
 from abc_core.sim.ik import BimanualIK
 from abc_core.sim.station import HOME
-from abc_core.sim.tool_space import ARM_DIM, DIM, STATE_DIM, ToolSpace, dimension_names, in_space, rotation
+from abc_core.sim.tool_space import ARM_DIM, DIM, STATE_DIM, ToolSpace, dimension_names, rotation
 from abc_core.video.cache import CacheEpisode
 
 #: an arm pose away from home (shoulder turned, elbow bent, wrist rolled), both arms
@@ -60,8 +60,7 @@ def test_inverse_kinematics_reaches_a_tool_pose_from_a_start_nearby(space):
 
 def test_a_tool_space_dataset_gives_the_tool_pose_of_the_cached_joints(cache, space):  # noqa: F811
     refs, _ = cache
-    norm = compute_norm_stats((in_space(CacheEpisode(r.cache_uri).states_actions(), "tool") for r in refs),
-                              state_dim=STATE_DIM)
+    norm = compute_norm_stats((CacheEpisode(r.cache_uri).states_actions() for r in refs), space="tool")
     assert len(norm.state.mean) == STATE_DIM and len(norm.actions.mean) == DIM
     data = ChunkDataset(refs, norm, DataConfig(image_size=32, action_space="tool"))
     sample = data[3]
@@ -90,8 +89,7 @@ def test_a_policy_trained_in_tool_space_runs_and_serves_joint_targets(tmp_path, 
     from abc_core.train.checkpoint import load_checkpoint
 
     refs, _ = cache
-    norm = compute_norm_stats((in_space(CacheEpisode(r.cache_uri).states_actions(), "tool") for r in refs),
-                              state_dim=STATE_DIM)
+    norm = compute_norm_stats((CacheEpisode(r.cache_uri).states_actions() for r in refs), space="tool")
     norm_path = tmp_path / "tool_norm_stats.json"
     norm_path.write_text(json.dumps(norm.to_json()))
     policy = replace(MICRO, action_space="tool", state_dim=STATE_DIM, action_dim=DIM)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from abc_core import layout
+from abc_core.sim.tool_space import in_space, widths
 
 EPS = 1e-6
 #: The smallest spread a dimension is scaled by (rad, or gripper fraction). A dimension that never moves in the
@@ -90,10 +90,10 @@ def column_stats(arrays: Iterable[np.ndarray], seed: int = 0) -> tuple[Stats, in
     return Stats(mean, std, q01, q99), count, n
 
 
-def compute_norm_stats(episodes: Iterable[np.ndarray], seed: int = 0, state_dim: int = layout.DIM) -> NormStats:
-    """Stats over (T, state_dim + action width) state-action arrays, ABC's (T, 28) by default (see
-    `column_stats`)."""
-    s, count, n = column_stats(episodes, seed)
-    d = state_dim
+def compute_norm_stats(episodes: Iterable[np.ndarray], seed: int = 0, space: str = "joint") -> NormStats:
+    """Stats over ABC's (T, 28) state-action arrays as a policy acting in `space` reads them
+    (abc_core.sim.tool_space.in_space; see `column_stats`)."""
+    s, count, n = column_stats((in_space(a, space) for a in episodes), seed)
+    d = widths(space)[0]
     return NormStats(Stats(s.mean[:d], s.std[:d], s.q01[:d], s.q99[:d]),
                      Stats(s.mean[d:], s.std[d:], s.q01[d:], s.q99[d:]), count, n)

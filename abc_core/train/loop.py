@@ -445,13 +445,12 @@ class Trainer:
         applied = {"threads": self.threads, "vision_lr_scale": vision_lr_scale(cfg, self.policy),
                    "precision": precision_applied(cfg, self.device, self.policy),
                    "near_constant_actions": idle}
-        size = self.policy.config.image_size
-        train_set, sizes, weights = datasets(job.train_episodes, norm, DataConfig(
-            image_size=size, chunk=self.policy.config.chunk, augment=augmentation(cfg), seed=cfg.seed,
-            frame_memory_gb=cfg.frame_memory_gb, action_space=space), job.mixture, environment)
-        val_set = ChunkDataset(job.val_episodes or job.train_episodes[:1], norm, DataConfig(
-            image_size=size, chunk=self.policy.config.chunk, frame_memory_gb=cfg.frame_memory_gb,
-            action_space=space), environment)
+        # validation reads the policy's chunks alike, unaugmented
+        val_config = DataConfig(image_size=self.policy.config.image_size, chunk=self.policy.config.chunk,
+                                frame_memory_gb=cfg.frame_memory_gb, action_space=space)
+        train_set, sizes, weights = datasets(job.train_episodes, norm, replace(
+            val_config, augment=augmentation(cfg), seed=cfg.seed), job.mixture, environment)
+        val_set = ChunkDataset(job.val_episodes or job.train_episodes[:1], norm, val_config, environment)
         applied["frames_in_memory_gb"] = round(sum(p.frame_bytes for p in [*train_set.datasets, val_set]
                                                    if p.keeps_frames) / 2 ** 30, 3)
         stream = BatchStream(sizes, weights, self.micro_batch, self.position, cfg.seed, self.rank, self.world,
