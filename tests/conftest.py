@@ -20,6 +20,18 @@ os.environ["PREFECT_HOME"] = tempfile.mkdtemp(prefix="abc-test-prefect-")
 atexit.register(shutil.rmtree, os.environ["PREFECT_HOME"], ignore_errors=True)
 
 
+@pytest.fixture(autouse=True)
+def torch_threads():
+    """Every test leaves torch's thread count as it found it. One that raised it above the cores and kept it there
+    once made every later test run oversubscribed (a 30 s test took over ten minutes on 2 cores)."""
+    before = sys.modules["torch"].get_num_threads() if "torch" in sys.modules else None
+    yield
+    if before is not None:
+        sys.modules["torch"].set_num_threads(before)
+    elif "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(len(os.sched_getaffinity(0)))
+
+
 @pytest.fixture(scope="session")
 def prefect_harness(tmp_path_factory):
     os.environ["PREFECT_LOCAL_STORAGE_PATH"] = str(tmp_path_factory.mktemp("prefect-results"))

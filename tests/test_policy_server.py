@@ -34,8 +34,10 @@ def checkpoint(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def served(checkpoint):
+    before = torch.get_num_threads()
     torch.set_num_threads(1)
-    return ServedPolicy(checkpoint, prompt=PROMPT)
+    yield ServedPolicy(checkpoint, prompt=PROMPT)
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
