@@ -24,12 +24,11 @@ atexit.register(shutil.rmtree, os.environ["PREFECT_HOME"], ignore_errors=True)
 def torch_threads():
     """Every test leaves torch's thread count as it found it. One that raised it above the cores and kept it there
     once made every later test run oversubscribed (a 30 s test took over ten minutes on 2 cores)."""
-    before = sys.modules["torch"].get_num_threads() if "torch" in sys.modules else None
+    torch = sys.modules.get("torch")  # imported by collecting nearly every test module; a test without it has none
+    before = torch.get_num_threads() if torch else None
     yield
-    if before is not None:
-        sys.modules["torch"].set_num_threads(before)
-    elif "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(len(os.sched_getaffinity(0)))
+    if torch:
+        torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="session")

@@ -13,10 +13,10 @@ import mujoco
 import numpy as np
 
 from abc_core import layout
+from abc_core.layout import SIDES
 from abc_core.sim.meshes import light_mesh
 
 MODEL = "robot_models/station/yam_station_linear_4310_d405/yam_station_linear_4310_d405.xml"
-SIDES = ("left", "right")
 GRIPPER_STROKE = 0.04695  # finger slide range (m); gripper 1.0 = fully open
 KP = (80.0, 80.0, 80.0, 10.0, 10.0, 10.0)  # i2rt/robots/config/yam_v1.yml
 KD = (5.0, 5.0, 5.0, 1.5, 1.5, 1.5)

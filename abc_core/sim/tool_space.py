@@ -8,19 +8,17 @@ near-linear function of where the object is, where in joint space it is the arm'
 changes in the learning benchmark: README, learning).
 
 The policy's state is the joints with the tool pose appended (34 numbers), so it knows both where the arm is and
-where its tool point is."""
+where its tool point is. The widths and names are plain declarations (the models and the data read them); MuJoCo
+and mink are imported only when a ToolSpace is built."""
 
 from __future__ import annotations
 
 from functools import lru_cache
 
-import mink
-import mujoco
 import numpy as np
 
 from abc_core import layout
-from abc_core.sim.ik import TCP, BimanualIK
-from abc_core.sim.station import SIDES, StationConfig, build_spec
+from abc_core.layout import SIDES
 
 #: how a policy's actions are expressed: "joint", ABC's 14-D joint targets; "tool", tool-point poses (this module)
 ACTION_SPACES = ("joint", "tool")
@@ -57,6 +55,11 @@ class ToolSpace:
     """Joint vectors to tool-point poses and back, through the station model's kinematics (the arms alone)."""
 
     def __init__(self):
+        import mujoco
+
+        from abc_core.sim.ik import TCP, BimanualIK
+        from abc_core.sim.station import StationConfig, build_spec
+
         self.model = build_spec(StationConfig()).compile()
         self.data = mujoco.MjData(self.model)
         self.ik = BimanualIK(self.model)
@@ -65,6 +68,8 @@ class ToolSpace:
 
     def poses(self, joints: np.ndarray) -> np.ndarray:
         """(T, 20) tool-space vectors of (T, 14) joint vectors."""
+        import mujoco
+
         joints = np.atleast_2d(np.asarray(joints, dtype=np.float64))
         out = np.empty((len(joints), DIM))
         grippers = list(layout.GRIPPER_INDICES)
@@ -92,6 +97,8 @@ class ToolSpace:
     def joints(self, tool: np.ndarray, start14: np.ndarray) -> np.ndarray:
         """(14,) joint targets that put the tool points where `tool` (20,) says, solved from `start14` (the last
         command), grippers taken from `tool`."""
+        import mink
+
         targets = {}
         for i, side in enumerate(SIDES):
             arm = tool[i * ARM_DIM: (i + 1) * ARM_DIM]
