@@ -272,3 +272,69 @@ def test_aux_state_weight_trains_on_the_environment_state_the_data_recorded(tmp_
     train(replace(job(tmp_path, cache, name="other", steps=2), policy=policy), progress=False)
     without = load_checkpoint(tmp_path / "other" / "checkpoints" / "step_0000002", weights="trained")
     assert without.policy.config.aux_state_weight == 0 and not hasattr(without.policy, "aux_state")
+
+
+def changed_from(a: dict, b: dict, prefix: str) -> bool:
+    return any(not torch.equal(a[k], b[k]) for k in a if k.startswith(prefix))
+
+
+def test_a_vision_stage_trains_the_encoder_alone_then_the_policy_on_its_frozen_features(tmp_path):
+    with_state = make_cache(tmp_path / "data", environment=True)
+    policy = replace(MICRO, aux_state_weight=1.0, conditioning="adaln")
+    staged = replace(job(tmp_path, with_state, steps=4, vision_steps=2, checkpoint_every=1, keep_best=10),
+                     policy=policy)
+    train(staged, progress=False, recorder=recorded(tmp_path))
+    w = {step: weights(tmp_path / "run", step) for step in (1, 2, 3, 4)}
+
+    def changed(a, b, prefix):
+        return changed_from(w[a], w[b], prefix)
+
+    # the vision stage: the encoder and its state readout learn, the policy's head waits
+    assert changed(1, 2, "vision.") and changed(1, 2, "aux_state.") and not changed(1, 2, "head.")
+    # then the encoder is frozen and the head learns
+    assert not changed(2, 4, "vision.") and not changed(2, 4, "aux_state.") and changed(2, 3, "head.")
+    ema = weights(tmp_path / "run", 4, "ema.safetensors")
+    assert all(torch.equal(ema[k], w[2][k]) for k in w[2] if k.startswith("vision."))  # the encoder that ran
+    run = recorded(tmp_path).rows("SELECT config FROM runs WHERE run_id = 'run'")[0]
+    assert json.loads(run["config"])["applied"]["vision_steps"] == 2
+
+    # what the head trained on is what the saved policy computes from the frames when it runs
+    from abc_core.data.dataset import ChunkDataset, DataConfig
+    from abc_core.train.loop import vision_features
+
+    saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "step_0000004")
+    trained, norm = saved.policy, saved.norm
+    images = ChunkDataset(with_state[0][2:], norm, DataConfig(image_size=32))
+    features = vision_features(trained, [images], torch.device("cpu"))
+    cached = ChunkDataset(with_state[0][2:], norm, DataConfig(image_size=32, images=False), features=features)
+    with torch.no_grad():
+        live = trained.summaries(images[5]["images"][None])[0][0]
+    assert "images" not in cached[5] and torch.allclose(cached[5]["vision_features"], live, atol=1e-5)
+
+    # a resume after the stage computes the same features again and continues exactly
+    train(replace(staged, run_id="short", run_dir=str(tmp_path / "short"), train=replace(staged.train, steps=3)),
+          progress=False)
+    train(replace(staged, run_id="short", run_dir=str(tmp_path / "short")), progress=False)
+    resumed = weights(tmp_path / "short", 4)
+    assert all(torch.equal(resumed[k], w[4][k]) for k in w[4])
+
+    # a finetune (or DAgger round) of it keeps the encoder frozen, unless told to train it
+    for name, freeze in (("kept", None), ("trained", False)):
+        child = replace(staged, run_id=name, run_dir=str(tmp_path / name), init_from=str(saved.folder),
+                        train=replace(staged.train, steps=2, vision_steps=0, freeze_vision=freeze))
+        summary = train(child, progress=False)
+        assert summary["applied"]["freeze_vision"] is (freeze is None)
+        after = weights(tmp_path / name, 2)
+        assert changed_from(ema, after, "head.")
+        assert changed_from(ema, after, "vision.") is (freeze is False)
+
+
+def test_a_vision_stage_needs_adaln_and_goes_without_where_the_data_has_no_environment_state(tmp_path, cache):
+    with_state = make_cache(tmp_path / "data", environment=True)
+    xattn = replace(job(tmp_path, with_state, vision_steps=2), policy=replace(MICRO, aux_state_weight=1.0))
+    with pytest.raises(ValueError, match="adaln"):
+        train(xattn, progress=False)
+    policy = replace(MICRO, aux_state_weight=1.0, conditioning="adaln")
+    summary = train(replace(job(tmp_path, cache, name="robot", steps=2, vision_steps=1), policy=policy),
+                    progress=False)
+    assert summary["applied"]["vision_steps"] == 0

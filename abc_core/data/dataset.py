@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import bisect
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -103,6 +103,9 @@ class ChunkDataset(Dataset):
     #: given, each sample carries its step's environment state normalized with these stats (zeros, and
     #: `has_environment_state` False, in an episode that recorded none): an auxiliary training target
     environment: Stats | None = None
+    #: given (cache_uri -> (T, cameras, summary width)), each sample carries its frame's precomputed vision
+    #: features as "vision_features": a frozen encoder's, computed once per frame (the training loop's vision stage)
+    features: Mapping[str, np.ndarray] | None = None
 
     def __post_init__(self):
         if not self.episodes:
@@ -158,6 +161,8 @@ class ChunkDataset(Dataset):
             "episode_id": ep.episode_id,
             "step": k,
             **(self._environment_at(ep, k) if self.environment is not None else {}),
+            **({"vision_features": torch.from_numpy(self.features[ep.cache_uri][k])}
+               if self.features is not None else {}),
         }
 
     def _environment_at(self, ep: EpisodeRef, k: int) -> dict:
@@ -196,12 +201,20 @@ class ChunkDataset(Dataset):
                      for r, v in views.items()}
         return views
 
+    def frames(self, uri: str) -> np.ndarray:
+        """(T, cameras, S, S, 3): every frame of the episode at `uri` at the model's size, unaugmented (decoded in
+        one pass, and kept when the selection's frames fit in memory)."""
+        if uri in self._frames:
+            return self._frames[uri]
+        views = self._decoded(uri, range(POOL.get(uri).num_frames))
+        frames = np.stack([views[r] for r in layout.CAMERA_ROLES], axis=1)
+        if self.keeps_frames:
+            self._frames[uri] = frames
+        return frames
+
     def _images(self, ep: EpisodeRef, k: int, epoch: int, index: int) -> dict:
         if self.keeps_frames:  # the whole episode decoded in one pass, the first time any of its steps is drawn
-            if ep.cache_uri not in self._frames:
-                views = self._decoded(ep.cache_uri, range(POOL.get(ep.cache_uri).num_frames))
-                self._frames[ep.cache_uri] = np.stack([views[r] for r in layout.CAMERA_ROLES], axis=1)
-            views = dict(zip(layout.CAMERA_ROLES, self._frames[ep.cache_uri][k], strict=True))
+            views = dict(zip(layout.CAMERA_ROLES, self.frames(ep.cache_uri)[k], strict=True))
         else:
             views = {role: frames[0] for role, frames in self._decoded(ep.cache_uri, [k]).items()}
         if self.config.augment is not None:

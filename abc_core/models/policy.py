@@ -282,6 +282,12 @@ class FlowPolicy(nn.Module):
     def prompt_encoder_trainable(self, trainable: bool) -> None:
         """Train the prompt encoder, or keep it as it starts (where the family has a separate one)."""
 
+    @property
+    def vision_frozen(self) -> bool:
+        """Whether the vision encoder has stopped training (after a vision stage), so its features of a frame are
+        fixed and can be computed once."""
+        return False
+
     def write_files(self, folder: Path, vocabulary_from: Path | None = None) -> None:
         """Files a checkpoint folder needs besides the weights (tokenizers)."""
 
@@ -322,9 +328,16 @@ class FlowPolicy(nn.Module):
         x_t = torch.where(in_prefix[..., None], actions + jitter, x_t)
         return x_t, t_tok, noise - actions, in_prefix
 
-    def forward(self, batch: dict, draws: Draws) -> torch.Tensor:
-        """The training loss (what DistributedDataParallel wraps)."""
-        return self.loss(batch, draws)
+    def forward(self, batch: dict, draws: Draws, vision_only: bool = False) -> torch.Tensor:
+        """The training loss (what DistributedDataParallel wraps); `vision_only`: the vision stage's
+        (`vision_loss`)."""
+        return self.vision_loss(batch) if vision_only else self.loss(batch, draws)
+
+    def vision_loss(self, batch: dict) -> torch.Tensor:
+        """The loss of a run's vision stage, which trains the encoder alone before the policy (TrainConfig
+        vision_steps); a family without one cannot run that stage."""
+        raise ValueError(f"{type(self).__name__} has no vision stage (vision_steps): it needs an ABC-DiT policy "
+                         "with aux_state_weight")
 
     def loss(self, batch: dict, draws: Draws | None = None) -> torch.Tensor:
         """Flow-matching loss with training-time RTC on a batch from `ChunkDataset`: the squared error of the
@@ -420,16 +433,30 @@ class ABCPolicy(FlowPolicy):
         super()._load_from_state_dict(*args, **kwargs)
 
     # -- conditioning -------------------------------------------------------------------------------------------
-    def encode(self, images: torch.Tensor, state: torch.Tensor, prompts: list[str],
-               drop_proprio: torch.Tensor | None = None, true_environment: torch.Tensor | None = None
-               ) -> Conditioning:
-        """images (B, cameras, 3, H, W) uint8 or float in [0, 1]; state (B, state_dim) normalized;
-        `true_environment` (B, environment_dim), in training: the recorded state the head is given in place of
-        the estimate, in the rows where it is not NaN."""
+    def summaries(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """images (B, cameras, 3, H, W) uint8 or float in [0, 1] -> the vision encoder's per-image summaries
+        (B, cameras, summary width) and tokens (B · cameras, T, width)."""
         b, cams = images.shape[:2]
         x = images.flatten(0, 1)
         x = x.float() / 255.0 if not x.is_floating_point() else x
         cls, patches = self.vision(x)
+        return cls.reshape(b, cams, -1), patches
+
+    def encode(self, images: torch.Tensor | None, state: torch.Tensor, prompts: list[str],
+               drop_proprio: torch.Tensor | None = None, true_environment: torch.Tensor | None = None,
+               features: torch.Tensor | None = None) -> Conditioning:
+        """images (B, cameras, 3, H, W) uint8 or float in [0, 1]; state (B, state_dim) normalized;
+        `true_environment` (B, environment_dim), in training: the recorded state the head is given in place of
+        the estimate, in the rows where it is not NaN; `features` (B, cameras, summary width): the summaries of a
+        frozen encoder, computed beforehand, in place of the images (adaln conditioning only: no tokens)."""
+        if features is None:
+            cls, patches = self.summaries(images)
+        elif self.config.conditioning != "adaln":
+            raise ValueError(f"precomputed vision features carry the summaries only: conditioning "
+                             f"{self.config.conditioning!r} needs the images")
+        else:
+            cls, patches = features, None
+        b, cams = cls.shape[:2]
         flat = cls.reshape(b, -1)  # (B, cameras · summary width)
         parts = [self.text_proj(self.prompt_embeddings(prompts))]
         proprio = self.proprio(state)
@@ -446,15 +473,37 @@ class ABCPolicy(FlowPolicy):
         if self.config.conditioning != "adaln":
             memory = self.pool(patches.reshape(b, cams, *patches.shape[1:]))
         if self.config.conditioning != "xattn":
-            summaries = self.summary(cls.reshape(b, cams, -1)) + self.camera
+            summaries = self.summary(cls) + self.camera
             parts = [summaries.flatten(1), *parts]
         return Conditioning(self.cond(torch.cat(parts, dim=-1)), memory, flat, estimate)
 
     def condition_batch(self, batch: dict, prompts: list[str], draws: Draws
                         ) -> tuple[Conditioning, torch.Tensor | None]:
-        cond = self.encode(batch["images"], batch["state"], prompts, draws.drop_proprio.to(batch["actions"].device),
-                           self.teacher_environment(batch, draws))
+        cond = self.encode(batch.get("images"), batch["state"], prompts,
+                           draws.drop_proprio.to(batch["actions"].device), self.teacher_environment(batch, draws),
+                           batch.get("vision_features"))
         return cond, self.aux_terms(cond, batch) if self.training else None
+
+    def vision_loss(self, batch: dict) -> torch.Tensor:
+        """The vision stage's loss: the environment-state error of the readout on the camera summaries alone
+        (`aux_state_loss`), which trains only the encoder and that readout."""
+        if not self.config.aux_state_weight or "environment_state" not in batch:
+            raise ValueError("the vision stage (vision_steps) regresses the recorded environment state: it needs "
+                             "aux_state_weight > 0 and data that records one")
+        cls, _ = self.summaries(batch["images"])
+        flat = cls.flatten(1)
+        return self.aux_state_loss(Conditioning(flat[:, :0], None, flat, self.aux_state(flat)), batch)
+
+    def freeze_vision(self) -> None:
+        """Keep the vision encoder and its environment-state readout as they are from now on (after a vision
+        stage): their features can then be computed once per frame."""
+        self.vision.requires_grad_(False)
+        if self.config.aux_state_weight:
+            self.aux_state.requires_grad_(False)
+
+    @property
+    def vision_frozen(self) -> bool:
+        return not any(p.requires_grad for p in self.vision.parameters())
 
     def prompt_encoder_trainable(self, trainable: bool) -> None:
         self.text.requires_grad_(trainable)
@@ -481,7 +530,7 @@ class ABCPolicy(FlowPolicy):
         c, terms = self.config, []
         if c.aux_action_weight:
             terms.append(c.aux_action_weight * self.aux_loss(cond, batch).mean())
-        if c.aux_state_weight and "environment_state" in batch:
+        if c.aux_state_weight and "environment_state" in batch and not self.vision_frozen:
             terms.append(c.aux_state_weight * self.aux_state_loss(cond, batch))
         return sum(terms) if terms else None
 

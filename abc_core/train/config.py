@@ -76,6 +76,14 @@ class TrainConfig:
                                           "the frames of every sample")
     threads: int | None = setting(None, "torch threads per rank; none: the rank's share of the cores, less one "
                                         "per loader worker (each decodes on a core of its own)")
+    vision_steps: int = setting(0, "a vision stage first: this many steps train the vision encoder alone, to "
+                                   "regress the recorded environment state (needs aux_state_weight and adaln "
+                                   "conditioning); then it is frozen, its features are computed once per frame and "
+                                   "the rest of the run trains the policy on them, without decoding an image; 0: "
+                                   "one stage, all trained together")
+    freeze_vision: bool | None = setting(None, "train the policy on the frozen vision encoder's features from the "
+                                               "first step (adaln conditioning); none: frozen when continuing a "
+                                               "policy whose encoder a vision stage froze, else trained")
     augment: bool = setting(True, "ABC's image augmentations: colour jitter on every view, and the top view's "
                                   "rotation and crop where augment_geometry says")
     augment_geometry: bool | None = setting(None, "rotate and crop the top view (ABC's, for real cameras that are "
@@ -111,6 +119,11 @@ class TrainConfig:
         if self.keyframe_weight < 0 or (self.start_weight or 0) < 0:
             raise ValueError(f"keyframe_weight {self.keyframe_weight}, start_weight {self.start_weight}: expected "
                              ">= 0")
+        if self.vision_steps < 0:
+            raise ValueError(f"vision_steps {self.vision_steps}: expected >= 0")
+        if self.vision_steps and self.freeze_vision:
+            raise ValueError(f"vision_steps {self.vision_steps} with freeze_vision: a vision stage trains the encoder "
+                             "that freeze_vision keeps frozen")
         if self.start_steps < 1:
             raise ValueError(f"start_steps {self.start_steps}: expected >= 1")
         if self.threads is not None and self.threads < 1:

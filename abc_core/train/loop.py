@@ -223,11 +223,13 @@ def to_device(batch: dict, device: torch.device) -> dict:
 
 
 def datasets(episodes: list[EpisodeRef], norm: NormStats, config: DataConfig, mixture: dict[str, float] | None,
-             environment: Stats | None = None) -> tuple[Mixture, list[int], list[float]]:
+             environment: Stats | None = None, features: dict[str, np.ndarray] | None = None
+             ) -> tuple[Mixture, list[int], list[float]]:
     """The training set as one dataset per mixture part (by default each source dataset is one), with the
     mixture's weights (default: by steps)."""
     names = sorted({e.mixture_part for e in episodes})
-    parts = [ChunkDataset([e for e in episodes if e.mixture_part == n], norm, config, environment) for n in names]
+    parts = [ChunkDataset([e for e in episodes if e.mixture_part == n], norm, config, environment, features)
+             for n in names]
     sizes = [len(p) for p in parts]
     if mixture:
         unknown = set(mixture) - set(names)
@@ -264,26 +266,48 @@ def sample_weights(parts: list[ChunkDataset], cfg: TrainConfig) -> list[np.ndarr
 def evaluate(policy: FlowPolicy, data: ChunkDataset, cfg: TrainConfig, device: torch.device) -> dict[str, float]:
     """val loss (the training loss on held-out steps, fixed noise) and val action error (mean L2 over the chunk
     between 10-step samples without a prefix and the true actions, in normalized units, over the action dimensions
-    that move in the data: a near-constant one says nothing of the policy)."""
+    that move in the data: a near-constant one says nothing of the policy); with an environment-state readout,
+    val state error (its mean squared error, normalized units)."""
     policy.eval()
     moving = torch.from_numpy(~data.norm.actions.near_constant).to(device)
     size = max(1, cfg.batch_size // max(1, cfg.accumulate))
     picks = np.linspace(0, len(data) - 1, min(len(data), size * cfg.val_batches)).astype(int)
     generator = torch.Generator().manual_seed(VAL_NOISE_SEED)
-    losses, errors, weights = [], [], []
+    losses, errors, weights, state_errors = [], [], [], []
     loader = DataLoader(torch.utils.data.Subset(data, picks.tolist()), batch_size=size)
     for batch in loader:
         batch = to_device(batch, device)
+        features = {"features": batch["vision_features"]} if "vision_features" in batch else {}
         with autocast(cfg, device):
             losses.append(policy.loss(batch, policy.draw(len(batch["actions"]), generator)).item())
-            cond = policy.encode(batch["images"], batch["state"], list(batch["prompt"]))
+            cond = policy.encode(batch.get("images"), batch["state"], list(batch["prompt"]), **features)
             sampled = policy.sample(cond, generator=generator).float()
+        if cond.environment is not None and "environment_state" in batch:
+            state_errors.append(policy.aux_state_loss(cond, batch).item())
         valid = ~batch["action_is_pad"]
         l2 = ((sampled - batch["actions"]) * moving).norm(dim=-1)
         errors.append((l2 * valid).sum().item())
         weights.append(valid.sum().item())
     policy.train()
-    return {"val_loss": float(np.mean(losses)), "val_action_error": float(sum(errors) / max(1, sum(weights)))}
+    return {"val_loss": float(np.mean(losses)), "val_action_error": float(sum(errors) / max(1, sum(weights))),
+            **({"val_state_error": float(np.mean(state_errors))} if state_errors else {})}
+
+
+@torch.no_grad()
+def vision_features(policy: FlowPolicy, parts: list[ChunkDataset], device: torch.device, batch: int = 64,
+                    progress: bool = False) -> dict[str, np.ndarray]:
+    """cache_uri -> (T, cameras, summary width) float32: the (frozen) vision encoder's summaries of every frame of
+    every episode in `parts`, unaugmented, as the policy computes them when it runs."""
+    policy.eval()
+    uris = {e.cache_uri: part for part in parts for e in part.episodes}
+    out = {}
+    for uri, part in tqdm(uris.items(), desc="vision features", unit="episode", disable=not progress):
+        frames = part.frames(uri)
+        chunks = [policy.summaries(torch.from_numpy(frames[i: i + batch]).permute(0, 1, 4, 2, 3).to(device))[0]
+                  for i in range(0, len(frames), batch)]
+        out[uri] = torch.cat(chunks).float().cpu().numpy()
+    policy.train()
+    return out
 
 
 def write_curves(run_dir: Path, history: list[dict]) -> Path | None:
@@ -319,6 +343,8 @@ class Trainer:
         self.micro_batch = micro
         self.recorder = recorder if self.main else None
         self.threads = training_threads(self.cfg)
+        self.vision_steps = self.cfg.vision_steps
+        self.freeze_vision = False  #: the whole run trains on a frozen encoder's features (set by the job)
 
     # -- state --------------------------------------------------------------------------------------------------
     def _labels(self, resume: Path | None) -> dict:
@@ -377,12 +403,21 @@ class Trainer:
             random.setstate(rngs["python"])
             np.random.set_state(rngs["numpy"])
             log.info("resuming %s from step %d (%s)", job.run_id, self.step, resume)
+        self._wrap()
+
+    def _wrap(self) -> None:
+        """What the loop calls: the policy, in DDP across ranks (which then reduces the gradients of what trains
+        now: in a vision stage, the encoder alone), compiled where asked."""
         self.model = self.policy
         if self.world > 1:
             self.model = DistributedDataParallel(self.policy, device_ids=[self.device] if self.device.type == "cuda"
-                                                 else None)
-        if cfg.compile:
+                                                 else None, find_unused_parameters=self._in_vision_stage)
+        if self.cfg.compile:
             self.model = torch.compile(self.model)
+
+    @property
+    def _in_vision_stage(self) -> bool:
+        return self.step < self.vision_steps
 
     def _environment_targets(self) -> Stats | None:
         """With aux_state_weight, the stats the training episodes' environment state is normalized with; the job's
@@ -435,6 +470,7 @@ class Trainer:
                 log.info("removed %s, left by an interrupted checkpoint write", stale)
         environment = self._environment_targets()
         job = self.job  # with the environment state's width, where the auxiliary target needs it
+        self._check_vision_stage(environment)
         self._build()
         norm = NormStats.load(Path(job.norm_stats))
         space = self.policy.config.action_space
@@ -444,19 +480,15 @@ class Trainer:
                         "floor and left out of val action error: %s", job.run_id, STD_FLOOR, ", ".join(idle))
         applied = {"threads": self.threads, "vision_lr_scale": vision_lr_scale(cfg, self.policy),
                    "precision": precision_applied(cfg, self.device, self.policy),
-                   "near_constant_actions": idle}
+                   "near_constant_actions": idle, "vision_steps": self.vision_steps,
+                   "freeze_vision": self.freeze_vision}
         # validation reads the policy's chunks alike, unaugmented
-        val_config = DataConfig(image_size=self.policy.config.image_size, chunk=self.policy.config.chunk,
-                                frame_memory_gb=cfg.frame_memory_gb, action_space=space)
-        train_set, sizes, weights = datasets(job.train_episodes, norm, replace(
-            val_config, augment=augmentation(cfg), seed=cfg.seed), job.mixture, environment)
-        val_set = ChunkDataset(job.val_episodes or job.train_episodes[:1], norm, val_config, environment)
+        self.val_config = DataConfig(image_size=self.policy.config.image_size, chunk=self.policy.config.chunk,
+                                     frame_memory_gb=cfg.frame_memory_gb, action_space=space)
+        self.norm, self.environment = norm, environment
+        train_set, val_set, batches = self._data()
         applied["frames_in_memory_gb"] = round(sum(p.frame_bytes for p in [*train_set.datasets, val_set]
                                                    if p.keeps_frames) / 2 ** 30, 3)
-        stream = BatchStream(sizes, weights, self.micro_batch, self.position, cfg.seed, self.rank, self.world,
-                             sample_weights(train_set.datasets, cfg))
-        extra = {"persistent_workers": True, "multiprocessing_context": "forkserver"} if cfg.loader_workers else {}
-        batches = iter(DataLoader(train_set, batch_sampler=stream, num_workers=cfg.loader_workers, **extra))
         if self.main:  # the run folder says what it trains on: a DAgger round continues from it
             job.save(self.run_dir / "job.json")
         if self.recorder:
@@ -474,12 +506,16 @@ class Trainer:
         cpu_start, cpu_before = time.process_time(), self.cpu_s
         last = self.step >= cfg.steps or self._over_budget()
         while not last:
+            if ((self.freeze_vision or self.vision_steps and self.step >= self.vision_steps)
+                    and not self.policy.vision_frozen):
+                train_set, val_set, batches = self._policy_stage([*train_set.datasets, val_set])
+            vision_only = self._in_vision_stage
             for micro in range(cfg.accumulate):
                 batch = to_device(next(batches), self.device)
                 draws = self.draws(self.position)
                 sync = micro == cfg.accumulate - 1 or self.world == 1
                 with (nullcontext() if sync else self.model.no_sync()), autocast(cfg, self.device):
-                    loss = self.model(batch, draws) / cfg.accumulate
+                    loss = self.model(batch, draws, vision_only) / cfg.accumulate
                 loss.backward()
                 running.append(loss.item() * cfg.accumulate)
                 self.position += 1
@@ -519,6 +555,63 @@ class Trainer:
         if self.world > 1:
             dist.barrier()
         return summary
+
+    def _check_vision_stage(self, environment: Stats | None) -> None:
+        """Whether the run has a vision stage, or trains on a frozen encoder throughout. Either needs a head that
+        reads only the camera summaries (what is cached), and a vision stage the environment state to regress:
+        where no training episode recorded one (real robots do not), the run trains in one stage, and says so."""
+        cfg, job = self.cfg, self.job
+        freeze = cfg.freeze_vision
+        if freeze is None and job.init_from:  # as the parent left it
+            parent = Path(job.init_from) / "config.json"
+            freeze = parent.is_file() and json.loads(parent.read_text()).get("vision_frozen", False)
+        self.freeze_vision = bool(freeze)
+        if not self.vision_steps and not self.freeze_vision:
+            return
+        policy = job.policy
+        if policy.family != "dit" or policy.conditioning != "adaln":
+            what = f"vision_steps {self.vision_steps}" if self.vision_steps else "a frozen vision encoder"
+            raise ValueError(f"{job.run_id}: {what} needs an ABC-DiT policy with adaln conditioning (the cached "
+                             f"features are the camera summaries), not {policy.family} with {policy.conditioning}")
+        if self.vision_steps and environment is None:
+            if self.main:
+                log.warning("%s: no environment state to train the vision stage on: training in one stage",
+                            job.run_id)
+            self.vision_steps = 0
+
+    def _data(self, features: dict[str, np.ndarray] | None = None) -> tuple[Mixture, ChunkDataset, Iterator[dict]]:
+        """The training mixture, the validation set and the batch iterator from the current data position: of
+        images, or of a frozen encoder's `features` of every frame (no image decoded)."""
+        cfg, job = self.cfg, self.job
+        config = self.val_config if features is None else replace(self.val_config, images=False)
+        train_config = replace(config, augment=augmentation(cfg), seed=cfg.seed)
+        train_set, sizes, weights = datasets(job.train_episodes, self.norm, train_config, job.mixture,
+                                             self.environment, features)
+        val_set = ChunkDataset(job.val_episodes or job.train_episodes[:1], self.norm, config, self.environment,
+                               features)
+        stream = BatchStream(sizes, weights, self.micro_batch, self.position, cfg.seed, self.rank, self.world,
+                             sample_weights(train_set.datasets, cfg))
+        extra = {"persistent_workers": True, "multiprocessing_context": "forkserver"} if cfg.loader_workers else {}
+        batches = iter(DataLoader(train_set, batch_sampler=stream, num_workers=cfg.loader_workers, **extra))
+        return train_set, val_set, batches
+
+    def _policy_stage(self, image_sets: list[ChunkDataset]) -> tuple[Mixture, ChunkDataset, Iterator[dict]]:
+        """The end of the vision stage (or a resume after it): the encoder and its readout are frozen, in the
+        moving average too, their features of every frame of `image_sets` are computed (from the frames they keep
+        in memory, where they do), and the data becomes those features."""
+        self.policy.freeze_vision()
+        if self.ema is not None:  # the average then holds the very encoder the features come from
+            for name in ("vision", "aux_state"):
+                if hasattr(self.policy, name):
+                    getattr(self.ema.module, name).load_state_dict(getattr(self.policy, name).state_dict())
+        self._wrap()
+        start = time.perf_counter()
+        features = vision_features(self.policy, image_sets, self.device, progress=self.progress)
+        if self.main:
+            log.info("%s: vision stage over at step %d: encoder frozen, features of %d frames in %d episodes computed "
+                     "in %.0f s", self.job.run_id, self.step, sum(len(f) for f in features.values()), len(features),
+                     time.perf_counter() - start)
+        return self._data(features)
 
     def _lr_factor(self, step: int) -> float:
         """The LR at `step` as a fraction of `lr`: linear warmup, then the schedule. A decay runs over the steps or
@@ -587,7 +680,7 @@ class Trainer:
                    "step": self.step, "position": self.position, "best": keep, "history": self.history,
                    "rng": states, "cpu_s": self.cpu_s}
         meta = {"run_id": job.run_id, "step": self.step, "parent": job.parent, "metrics": metrics,
-                "ema_decay": self.cfg.ema_decay,
+                "ema_decay": self.cfg.ema_decay, "vision_frozen": self.policy.vision_frozen,
                 "mixture": job.mixture, "kind": job.kind, "labels": self.labels}
         save_checkpoint(folder, self.policy, meta, Path(job.norm_stats), trainer,
                         vocabulary_from=Path(job.init_from) if job.init_from else None,
