@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+SIDES = ("left", "right")  #: the arms, in the order the vectors list them
 #: Per arm: 6 revolute joints (rad) then the gripper, normalized to [0, 1]. Left arm first.
-SIDES = ("left", "right")
 ARM_JOINTS = 6
 JOINT_NAMES: tuple[str, ...] = tuple(
     [f"left_joint{i}" for i in range(1, 7)]

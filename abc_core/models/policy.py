@@ -491,8 +491,7 @@ class ABCPolicy(FlowPolicy):
             raise ValueError("the vision stage (vision_steps) regresses the recorded environment state: it needs "
                              "aux_state_weight > 0 and data that records one")
         cls, _ = self.summaries(batch["images"])
-        flat = cls.flatten(1)
-        return self.aux_state_loss(Conditioning(flat[:, :0], None, flat, self.aux_state(flat)), batch)
+        return self.aux_state_loss(self.aux_state(cls.flatten(1)), batch)
 
     def freeze_vision(self) -> None:
         """Keep the vision encoder and its environment-state readout as they are from now on (after a vision
@@ -531,15 +530,15 @@ class ABCPolicy(FlowPolicy):
         if c.aux_action_weight:
             terms.append(c.aux_action_weight * self.aux_loss(cond, batch).mean())
         if c.aux_state_weight and "environment_state" in batch and not self.vision_frozen:
-            terms.append(c.aux_state_weight * self.aux_state_loss(cond, batch))
+            terms.append(c.aux_state_weight * self.aux_state_loss(cond.environment, batch))
         return sum(terms) if terms else None
 
-    def aux_state_loss(self, cond: Conditioning, batch: dict) -> torch.Tensor:
-        """Squared error of the environment state regressed from the camera summaries, over the samples that have
-        one (normalized units)."""
-        target = batch["environment_state"].to(cond.images.device)
-        has = batch["has_environment_state"].to(cond.images.device).float()
-        error = F.mse_loss(cond.environment, target, reduction="none").mean(-1)
+    def aux_state_loss(self, estimate: torch.Tensor, batch: dict) -> torch.Tensor:
+        """Squared error of the environment state `estimate` (B, environment_dim), regressed from the camera
+        summaries, over the samples that have one (normalized units)."""
+        target = batch["environment_state"].to(estimate.device)
+        has = batch["has_environment_state"].to(estimate.device).float()
+        error = F.mse_loss(estimate, target, reduction="none").mean(-1)
         return (error * has).sum() / has.sum().clamp(min=1.0)
 
     def aux_loss(self, cond: Conditioning, batch: dict) -> torch.Tensor:

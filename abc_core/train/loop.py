@@ -283,7 +283,7 @@ def evaluate(policy: FlowPolicy, data: ChunkDataset, cfg: TrainConfig, device: t
             cond = policy.encode(batch.get("images"), batch["state"], list(batch["prompt"]), **features)
             sampled = policy.sample(cond, generator=generator).float()
         if cond.environment is not None and "environment_state" in batch:
-            state_errors.append(policy.aux_state_loss(cond, batch).item())
+            state_errors.append(policy.aux_state_loss(cond.environment, batch).item())
         valid = ~batch["action_is_pad"]
         l2 = ((sampled - batch["actions"]) * moving).norm(dim=-1)
         errors.append((l2 * valid).sum().item())
