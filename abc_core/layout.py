@@ -43,3 +43,32 @@ def tick_times_ns(start_ns: int, end_ns: int) -> np.ndarray:
         return np.zeros(0, dtype=np.int64)
     n = int((end_ns - start_ns) // TICK_NS)
     return start_ns + TICK_NS * np.arange(1, n + 1, dtype=np.int64)
+
+#: The environment state a simulated episode may record (privileged, for training targets only): per free object,
+#: its position and unit quaternion (w, x, y, z).
+OBJECT_POSE = 7
+#: What a policy's environment-state readout regresses (PolicyConfig.environment_target): "pose", the state as
+#: recorded; "position", each object's position; "position_axis", its position and its own z axis as the outer
+#: product z zᵀ (upper triangle, 6 numbers), the same for a capsule, cylinder or plate turned end over end or
+#: spun about that axis, which look alike, where their quaternions differ.
+ENVIRONMENT_TARGETS = ("pose", "position", "position_axis")
+
+
+def environment_target(state: np.ndarray, target: str) -> np.ndarray:
+    """(T, E) recorded environment states -> (T, width) of `target` (one of ENVIRONMENT_TARGETS)."""
+    if target not in ENVIRONMENT_TARGETS:
+        raise ValueError(f"environment target {target!r}: expected one of {', '.join(ENVIRONMENT_TARGETS)}")
+    if target == "pose":
+        return state
+    if state.shape[1] % OBJECT_POSE:
+        raise ValueError(f"environment state {state.shape[1]} wide: the {target!r} target needs {OBJECT_POSE} "
+                         "numbers (position, quaternion) per object")
+    from scipy.spatial.transform import Rotation
+
+    poses = state.reshape(len(state), -1, OBJECT_POSE)
+    if target == "position":
+        return poses[..., :3].reshape(len(state), -1)
+    axis = Rotation.from_quat(poses[..., 3:].reshape(-1, 4), scalar_first=True).as_matrix()[:, :, 2]
+    rows, cols = np.triu_indices(3)
+    outer = (axis[:, rows] * axis[:, cols]).reshape(*poses.shape[:2], len(rows))
+    return np.concatenate([poses[..., :3], outer], -1).reshape(len(state), -1)

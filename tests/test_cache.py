@@ -192,3 +192,45 @@ def test_torchcodec_backend_gives_the_same_frames_and_scans_nothing(tmp_path):
     opened = tc.bytes_read
     assert np.array_equal(tc.stacked(indices), pyav.stacked(indices))
     assert tc.bytes_read - opened < (out / cache.VIDEO).stat().st_size  # random access, not a whole-file read
+
+
+def test_the_position_axis_target_is_the_same_for_a_capsule_that_looks_the_same(tmp_path):
+    """A capsule turned end over end or spun about its own axis looks the same, and its quaternion does not: the
+    position_axis target (position and z zᵀ) is the same for all three, the pose target is not; samples carry the
+    chosen target, normalized with stats of that target, and a state that is not 7 per object is an error that
+    names the episode."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef, environment_stats
+    from abc_core.layout import environment_target
+
+    lying = Rotation.from_euler("z", 0.7) * Rotation.from_euler("y", np.pi / 2)  # on the table, yawed 0.7 rad
+    looks_alike = [lying, lying * Rotation.from_euler("x", np.pi), lying * Rotation.from_euler("z", 1.1)]
+    poses = np.array([[0.3, -0.5, 0.02, *r.as_quat(scalar_first=True)] for r in looks_alike])
+    target = environment_target(poses, "position_axis")
+    assert target.shape == (3, 9) and np.allclose(target, target[0])
+    axis = np.array([np.cos(0.7), np.sin(0.7), 0.0])
+    assert np.allclose(target[0], [0.3, -0.5, 0.02, *np.outer(axis, axis)[np.triu_indices(3)]])
+    assert not np.allclose(poses[1, 3:], poses[0, 3:]) and not np.allclose(poses[2, 3:], poses[0, 3:])
+    assert np.array_equal(environment_target(poses, "position"), poses[:, :3])
+
+    ep, _ = make_episode(num_steps=40)
+    rng = np.random.default_rng(2)
+    world = np.concatenate([rng.normal(size=(40, 3)), Rotation.random(40, rng).as_quat(scalar_first=True)], 1)
+    folder = cache.write_episode(replace(ep, environment_state=world), tmp_path / "train" / "episode_e1")
+    refs = [EpisodeRef(str(folder), "d", "e1", 40)]
+    stats = environment_stats(refs, "position_axis")
+    expected = environment_target(world, "position_axis")
+    assert np.allclose(stats.mean, expected.mean(0))
+    norm = compute_norm_stats([cache.CacheEpisode(str(folder)).states_actions()])
+    sample = ChunkDataset(refs, norm, DataConfig(image_size=32, images=False, environment_target="position_axis"),
+                          stats)[5]
+    assert np.allclose(sample["environment_state"].numpy(), stats.normalize(expected[5]), atol=1e-5)
+    odd = cache.write_episode(replace(ep, episode_id="e2", environment_state=world[:, :5]),
+                              tmp_path / "train" / "episode_e2")
+    with pytest.raises(ValueError, match="episode e2 .*environment state 5 wide: the 'position' target needs 7"):
+        environment_stats([EpisodeRef(str(odd), "d", "e2", 40)], "position")
+    with pytest.raises(ValueError, match="environment_target 'quaternion'"):
+        DataConfig(environment_target="quaternion")

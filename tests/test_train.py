@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
+from scipy.spatial.transform import Rotation
 
 from abc_core.data.dataset import EpisodeRef
 from abc_core.data.norm import compute_norm_stats
@@ -30,15 +31,20 @@ MICRO = PolicyConfig(vision=ViTConfig(image_size=32, patch=16, width=32, depth=1
                      text_dim=32, max_prefix=3)
 
 
-def make_cache(root, environment: bool = False):
+def make_cache(root, environment: bool = False, poses: bool = False):
     """Three synthetic episodes re-encoded into training-cache episodes under `root`, and their norm stats; with
-    `environment`, each records a 3-wide environment state."""
+    `environment`, each records a 3-wide environment state; with `poses`, a simulator's 7-wide one (an object's
+    position and unit quaternion)."""
     folders = synthetic.write_dataset(root / "raw", episodes=3, seconds=1.2, size=(64, 48), seed=4)
     refs = []
     for i, folder in enumerate(folders):
         episode = recorder.read(source_uri(folder))
-        if environment:
-            episode = replace(episode, environment_state=episode.states[:, :3] + i)
+        if environment or poses:
+            state = episode.states[:, :3] + i
+            if poses:
+                state = np.concatenate([state, Rotation.from_rotvec(episode.states[:, 3:6]).as_quat(
+                    scalar_first=True)], 1)
+            episode = replace(episode, environment_state=state)
         dest = write_episode(episode, root / "cache" / "train" / f"episode_{episode.episode_id}", image_size=32)
         refs.append(EpisodeRef(str(dest), "synth" if i < 2 else "other", episode.episode_id, episode.num_steps,
                                episode.prompt, episode.operator_id, tuple((s.start_step, s.end_step, s.label)
@@ -272,6 +278,21 @@ def test_aux_state_weight_trains_on_the_environment_state_the_data_recorded(tmp_
     train(replace(job(tmp_path, cache, name="other", steps=2), policy=policy), progress=False)
     without = load_checkpoint(tmp_path / "other" / "checkpoints" / "step_0000002", weights="trained")
     assert without.policy.config.aux_state_weight == 0 and not hasattr(without.policy, "aux_state")
+
+
+def test_the_environment_target_decides_what_the_readout_regresses(tmp_path):
+    """On a simulator's poses (position and quaternion), the position_axis target is position and z zᵀ: the
+    readout regresses 9 numbers, and the saved run says which target it was."""
+    with_poses = make_cache(tmp_path / "data", poses=True)
+    for target, width in (("pose", 7), ("position", 3), ("position_axis", 9)):
+        policy = replace(MICRO, aux_state_weight=1.0, environment_target=target)
+        train(replace(job(tmp_path, with_poses, name=target, steps=1), policy=policy), progress=False)
+        trained = load_checkpoint(tmp_path / target / "checkpoints" / "step_0000001", weights="trained")
+        assert trained.policy.config.environment_target == target
+        assert trained.policy.config.environment_dim == width
+        assert weights(tmp_path / target, 1)["aux_state.2.weight"].shape == (width, 32)
+    with pytest.raises(ValueError, match="environment_target 'quaternion'"):
+        replace(MICRO, environment_target="quaternion")
 
 
 def changed_from(a: dict, b: dict, prefix: str) -> bool:

@@ -67,20 +67,35 @@ class DataConfig:
     #: the space states and actions are given in (abc_core.sim.tool_space.ACTION_SPACES): "joint", the cache's
     #: own; "tool", tool-point poses by forward kinematics, the joints kept in the state
     action_space: str = "joint"
+    #: what of the recorded environment state a sample carries (layout.ENVIRONMENT_TARGETS)
+    environment_target: str = "pose"
 
     def __post_init__(self):
         if self.chunk < 1 or self.image_size < 8:
             raise ValueError(f"chunk {self.chunk} and image_size {self.image_size} must be >= 1 and >= 8")
+        if self.environment_target not in layout.ENVIRONMENT_TARGETS:
+            raise ValueError(f"environment_target {self.environment_target!r}: expected one of "
+                             f"{', '.join(layout.ENVIRONMENT_TARGETS)}")
         widths(self.action_space)
 
 
-def environment_stats(episodes: Sequence[EpisodeRef]) -> Stats | None:
-    """Normalization stats of the episodes' recorded environment state (each episode once, however many windows
-    of it are selected), None where none has one; an episode whose width differs from the first's is an error
-    that names it."""
+def environment_of(ep: EpisodeRef, target: str) -> np.ndarray | None:
+    """The episode's recorded environment state as `target` (layout.ENVIRONMENT_TARGETS), None where it has none;
+    a state the target cannot be read from is an error that names the episode."""
+    env = CacheEpisode(ep.cache_uri).environment_state()
+    try:
+        return None if env is None else layout.environment_target(env, target)
+    except ValueError as e:
+        raise ValueError(f"episode {ep.episode_id} ({ep.cache_uri}): {e}") from None
+
+
+def environment_stats(episodes: Sequence[EpisodeRef], target: str = "pose") -> Stats | None:
+    """Normalization stats of the episodes' recorded environment state as `target` (each episode once, however
+    many windows of it are selected), None where none has one; an episode whose width differs from the first's is
+    an error that names it."""
     found, width = [], None
     for e in {e.cache_uri: e for e in episodes}.values():
-        env = CacheEpisode(e.cache_uri).environment_state()
+        env = environment_of(e, target)
         if env is not None:
             width = width or env.shape[1]
             found.append(checked_width(e, env, width))
@@ -166,7 +181,7 @@ class ChunkDataset(Dataset):
         }
 
     def _environment_at(self, ep: EpisodeRef, k: int) -> dict:
-        env = _recent(self._environment, ep.cache_uri, lambda: CacheEpisode(ep.cache_uri).environment_state())
+        env = _recent(self._environment, ep.cache_uri, lambda: environment_of(ep, self.config.environment_target))
         width = len(self.environment.mean)
         row = np.zeros(width) if env is None else self.environment.normalize(checked_width(ep, env, width)[k])
         return {"environment_state": torch.from_numpy(row.astype(np.float32)),

@@ -71,7 +71,11 @@ class PolicyConfig:
     #: objects are) regressed from the camera summaries alone, where the data has one; a supervised signal that
     #: teaches the encoder to find the objects long before the action loss does (README: learning); 0: none
     aux_state_weight: float = 0.0
-    environment_dim: int = 0  #: width of that environment state; 0: the training loop sets it from the data
+    #: what of the recorded environment state that loss regresses (layout.ENVIRONMENT_TARGETS): "pose", every
+    #: object's position and quaternion as recorded; "position"; "position_axis", the position and an axis
+    #: representation a symmetric object's look decides, where its quaternion is ambiguous (README: learning)
+    environment_target: str = "pose"
+    environment_dim: int = 0  #: width of that target; 0: the training loop sets it from the data
     #: the head is also conditioned on that estimate of the environment state (needs aux_state_weight), so vision
     #: reaches the actions through a few supervised numbers (where the objects are); an ablation, measured worse
     #: than without on the tiny recipe (README: learning)
@@ -114,6 +118,9 @@ class PolicyConfig:
         if self.environment_input and not self.aux_state_weight:
             raise ValueError("environment_input needs aux_state_weight > 0: the estimate it conditions on is trained "
                              "by that loss")
+        if self.environment_target not in layout.ENVIRONMENT_TARGETS:
+            raise ValueError(f"environment_target {self.environment_target!r}: expected one of "
+                             f"{', '.join(layout.ENVIRONMENT_TARGETS)}")
         if not 0 <= self.p_true_environment <= 1:
             raise ValueError(f"p_true_environment {self.p_true_environment}: expected a probability")
         if self.vision_weights and self.vision.kind != "vit":

@@ -426,7 +426,7 @@ class Trainer:
         job = self.job
         if not job.policy.aux_state_weight:
             return None
-        stats = environment_stats(job.train_episodes)
+        stats = environment_stats(job.train_episodes, job.policy.environment_target)
         if stats is None:
             if self.main:
                 log.warning("%s: none of the %d training episodes recorded an environment state: training without "
@@ -484,7 +484,8 @@ class Trainer:
                    "freeze_vision": self.freeze_vision}
         # validation reads the policy's chunks alike, unaugmented
         self.val_config = DataConfig(image_size=self.policy.config.image_size, chunk=self.policy.config.chunk,
-                                     frame_memory_gb=cfg.frame_memory_gb, action_space=space)
+                                     frame_memory_gb=cfg.frame_memory_gb, action_space=space,
+                                     environment_target=self.policy.config.environment_target)
         self.norm, self.environment = norm, environment
         train_set, val_set, batches = self._data()
         applied["frames_in_memory_gb"] = round(sum(p.frame_bytes for p in [*train_set.datasets, val_set]
