@@ -101,6 +101,31 @@ def trial_results(catalog, checkpoint_id: str, spec: str, seed: int, trials: int
         "AND status = 'scored' AND seed >= ? AND seed < ? ORDER BY seed", [checkpoint_id, spec, seed, seed + trials])]
 
 
+def first_frame_error(folder: str, train: list, val: list) -> str:
+    """How far (cm, RMS over `val`'s episodes, in x and y) the checkpoint's environment-state readout puts the
+    bottle at each episode's first frame, where the policy must find it before it has moved it: what its vision
+    knows of where to reach. "-" where the policy has no readout."""
+    import torch
+
+    from abc_core.data.dataset import ChunkDataset, DataConfig, environment_of, environment_stats
+    from abc_core.train import load_checkpoint
+
+    torch.set_num_threads(1)
+    saved = load_checkpoint(folder)
+    policy, c = saved.policy.eval(), saved.policy.config
+    if not c.aux_state_weight:
+        return "-"
+    stats = environment_stats(train, c.environment_target)  # what the run normalized its target with
+    data = ChunkDataset(val, saved.norm, DataConfig(image_size=c.image_size, action_space=c.action_space))
+    starts = np.cumsum([0] + [e.steps for e in val])[:-1]
+    with torch.no_grad():
+        summaries = torch.cat([policy.summaries(data[int(i)]["images"][None])[0] for i in starts])
+        estimate = stats.unnormalize(policy.aux_state(summaries.flatten(1)).double().numpy())
+    truth = np.stack([environment_of(e, c.environment_target)[e.start] for e in val])
+    x, y = 100 * np.sqrt(np.mean((estimate[:, :2] - truth[:, :2]) ** 2, axis=0))  # every target begins x, y, z
+    return f"{x:.1f}, {y:.1f}"
+
+
 def metric(catalog, run_id: str, step: int, name: str) -> float | None:
     """`name` at `step`, or its last value logged before (train loss is logged every few steps)."""
     rows = catalog.rows("SELECT value FROM train_metrics WHERE run_id = ? AND name = ? AND step <= ? "
@@ -187,14 +212,16 @@ def main() -> None:
         catalog = Catalog(Workspace.from_env().catalog_path)
         prompt = catalog.rows("SELECT any_value(prompt) AS p FROM usable_episodes WHERE dataset = ?", [dataset])[0]["p"]
 
+        train, val = ([EpisodeRef(**r) for r in catalog.select_episodes(datasets=[dataset], split=split)]
+                      for split in ("train", "val"))
+
         t0 = time.perf_counter()
         ablation = None
         if args.privileged:  # on the second core, while the image policy trains on the first
-            episodes = [EpisodeRef(**r) for r in catalog.select_episodes(datasets=[dataset], split="train")]
-            norm = compute_norm_stats((CacheEpisode(e.cache_uri).states_actions() for e in episodes),
+            norm = compute_norm_stats((CacheEpisode(e.cache_uri).states_actions() for e in train),
                                       space=args.policy.get("action_space", "joint"))
             workers = pool(1)
-            ablation = workers.submit(privileged.train, episodes, norm, TASK, options, budget_s, (1.0,),
+            ablation = workers.submit(privileged.train, train, norm, TASK, options, budget_s, (1.0,),
                                       home / "privileged", overrides=args.policy)
         run = pretrain(datasets=[dataset], run_name=args.run_name or f"learning-{args.bottles}",
                        backbone=args.backbone, policy=args.policy, train=TrainConfig(**{
@@ -225,8 +252,9 @@ def main() -> None:
         table = Table(title=f"tiny preset ({run['run_id']}) on {args.episodes} expert episodes of bottles "
                             f"({args.bottles} bottle{'s' if args.bottles > 1 else ''}), {args.cpu_minutes:.0f} "
                             f"CPU-minute budget, {args.trials} held-out seeds, trials capped at {args.seconds:.0f} s")
-        for column in ("policy", "CPU-min", "steps", "train loss", "val loss", "val action error", "progress",
-                       "strict success [95% CI]", "share of expert progress"):
+        for column in ("policy", "CPU-min", "steps", "train loss", "val loss", "val action error",
+                       "first-frame bottle error x, y (cm)", "progress", "strict success [95% CI]",
+                       "share of expert progress"):
             table.add_column(column)
 
         def cells(s):
@@ -239,20 +267,22 @@ def main() -> None:
             curves["image policy"].append((c["cpu_s"] / 60, s))
             values = [metric(catalog, run["run_id"], c["step"], n) for n in ("train_loss", "val_loss",
                                                                             "val_action_error")]
+            path = catalog.rows("SELECT path FROM checkpoints WHERE checkpoint_id = ?", [c["checkpoint_id"]])
             table.add_row(c["checkpoint_id"], f"{c['cpu_s'] / 60:.1f}", str(c["step"]),
-                          *(f"{v:.4f}" if v is not None else "-" for v in values), *cells(s))
+                          *(f"{v:.4f}" if v is not None else "-" for v in values),
+                          first_frame_error(path[0]["path"], train, val), *cells(s))
         if seen:
             s = success(trial_results(catalog, chosen[-1]["checkpoint_id"], spec, DEMO_SEED, seen))
-            table.add_row(f"{chosen[-1]['checkpoint_id']} on {seen} demonstration seeds", "", "", "", "", "",
+            table.add_row(f"{chosen[-1]['checkpoint_id']} on {seen} demonstration seeds", "", "", "", "", "", "",
                           *cells(s))
         for p in saved:
             s = success(refs[p["path"]])
             curves["privileged state"].append((p["cpu_s"] / 60, s))
             table.add_row("privileged state (bottle poses, no images)", f"{p['cpu_s'] / 60:.1f}", str(p["step"]),
-                          f"{p['loss']:.4f}", "", "", *cells(s))
+                          f"{p['loss']:.4f}", "", "", "", *cells(s))
         flat = {which: success(refs[which]) for which in ("expert", "do-nothing")}
         for which, s in flat.items():
-            table.add_row(which, "", "", "", "", "", *cells(s))
+            table.add_row(which, "", "", "", "", "", "", *cells(s))
         console.print(table)
         path = plot({k: v for k, v in curves.items() if v}, flat, f"bottles ({args.bottles}), tiny preset, "
                     f"{args.trials} held-out seeds", args.plot)
