@@ -9,7 +9,8 @@ trial capped at `--seconds` of sim time. `--privileged` trains the privileged-st
 bottles' starting poses in place of images, same head, loss, sampler and runner, same CPU budget on the other
 core) and scores it at the full budget on the same seeds: it tells a vision failure from a control failure.
 Printed: mean progress and strict success with its 95 % interval (Wilson) per policy, the share of the expert's
-progress, the losses at each checkpoint, the time each stage took and the machine's load; `--plot` gets strict
+progress, the losses at each checkpoint and how far its environment-state readout puts the bottle at the
+validation episodes' first frames (cm), the time each stage took and the machine's load; `--plot` gets strict
 success against CPU-minutes as a PNG. `--fit-trials N` scores the last checkpoint on N demonstration seeds too
 (what it fits, beside what it generalizes to). `--home DIR` keeps the workspace: a rerun resumes. For an
 ablation, `--train JSON` and `--policy JSON` change settings of the recipe and fields of the preset, and
