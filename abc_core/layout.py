@@ -44,6 +44,7 @@ def tick_times_ns(start_ns: int, end_ns: int) -> np.ndarray:
     n = int((end_ns - start_ns) // TICK_NS)
     return start_ns + TICK_NS * np.arange(1, n + 1, dtype=np.int64)
 
+
 #: The environment state a simulated episode may record (privileged, for training targets only): per free object,
 #: its position and unit quaternion (w, x, y, z).
 OBJECT_POSE = 7
@@ -54,10 +55,15 @@ OBJECT_POSE = 7
 ENVIRONMENT_TARGETS = ("pose", "position", "position_axis")
 
 
+def check_environment_target(target: str) -> None:
+    """An error unless `target` is one of ENVIRONMENT_TARGETS."""
+    if target not in ENVIRONMENT_TARGETS:
+        raise ValueError(f"environment_target {target!r}: expected one of {', '.join(ENVIRONMENT_TARGETS)}")
+
+
 def environment_target(state: np.ndarray, target: str) -> np.ndarray:
     """(T, E) recorded environment states -> (T, width) of `target` (one of ENVIRONMENT_TARGETS)."""
-    if target not in ENVIRONMENT_TARGETS:
-        raise ValueError(f"environment target {target!r}: expected one of {', '.join(ENVIRONMENT_TARGETS)}")
+    check_environment_target(target)
     if target == "pose":
         return state
     if state.shape[1] % OBJECT_POSE:

@@ -73,9 +73,7 @@ class DataConfig:
     def __post_init__(self):
         if self.chunk < 1 or self.image_size < 8:
             raise ValueError(f"chunk {self.chunk} and image_size {self.image_size} must be >= 1 and >= 8")
-        if self.environment_target not in layout.ENVIRONMENT_TARGETS:
-            raise ValueError(f"environment_target {self.environment_target!r}: expected one of "
-                             f"{', '.join(layout.ENVIRONMENT_TARGETS)}")
+        layout.check_environment_target(self.environment_target)
         widths(self.action_space)
 
 

@@ -118,9 +118,7 @@ class PolicyConfig:
         if self.environment_input and not self.aux_state_weight:
             raise ValueError("environment_input needs aux_state_weight > 0: the estimate it conditions on is trained "
                              "by that loss")
-        if self.environment_target not in layout.ENVIRONMENT_TARGETS:
-            raise ValueError(f"environment_target {self.environment_target!r}: expected one of "
-                             f"{', '.join(layout.ENVIRONMENT_TARGETS)}")
+        layout.check_environment_target(self.environment_target)
         if not 0 <= self.p_true_environment <= 1:
             raise ValueError(f"p_true_environment {self.p_true_environment}: expected a probability")
         if self.vision_weights and self.vision.kind != "vit":
