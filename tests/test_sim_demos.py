@@ -8,12 +8,14 @@ import pytest
 from typer.testing import CliRunner
 
 from abc_cli.main import app
-from abc_core.sim.demos import DemoSpec, generate, record_demo, render_rollout, run_expert, segments
+from abc_core.formats import recorder
+from abc_core.sim.demos import DemoSpec, generate, record_demo, render_placements, render_rollout, run_expert, segments
 from abc_core.sim.env import make_env
 from abc_core.sim.experts import STYLES
 from abc_core.sim.station import HOME
 from abc_core.sim.tasks.base import set_free_pose
 from abc_core.sim.tasks.bottles import BIN_CENTRE, BIN_INNER
+from abc_core.train.placements import through_codec
 from abc_core.video.cache import CacheEpisode
 from abc_core.video.decode import count_video_frames, iter_video
 from catalog import Catalog
@@ -92,6 +94,14 @@ def test_a_recorded_demo_has_frames_states_actions_and_phases_in_step(tmp_path):
     assert world.shape == (len(states), 7) and np.allclose(world[0], start, atol=1e-9)
     assert np.allclose(np.linalg.norm(world[:, 3:], axis=1), 1) and (world[:, 3] >= 0).all()
     assert np.linalg.norm(world[-1, :2] - BIN_CENTRE[:2]) < np.linalg.norm(world[0, :2] - BIN_CENTRE[:2]) - 0.05
+    # a placement render is that first frame without the expert's run: the same poses, and the same views once
+    # through the recorder's encoder (what no other placement's are)
+    views, poses = render_placements("bottles", range(3, 5), image_size=48, bottles=1)
+    assert poses.shape == (2, 7) and np.allclose(poses[0], world[0], atol=1e-9) and not np.allclose(*poses)
+    first = next(iter_video(folder / "top.mp4")).astype(float)
+    encoded = through_codec(views["top"], recorder.ENCODER, tmp_path / "renders.mp4")
+    off = [(np.abs(frame - first).max(-1) > 50).sum() for frame in encoded]
+    assert views["top"].shape == (2, 48, 48, 3) and off[0] <= 2 < off[1], off
 
 
 def test_sim_demos_go_through_prepare_data(workspace, tmp_path, prefect_harness):

@@ -350,6 +350,42 @@ def test_a_vision_stage_trains_the_encoder_alone_then_the_policy_on_its_frozen_f
         assert changed_from(ema, after, "vision.") is (freeze is False)
 
 
+def test_placement_renders_join_the_vision_stage_with_their_poses_as_targets(tmp_path):
+    """First frames of the sim task at placements no demonstration or trial uses, their bottles' positions the
+    targets, normalized like the data's; a vision stage trains on them beside the data."""
+    from abc_core.data.dataset import environment_stats
+    from abc_core.sim import PLACEMENT_SEED
+    from abc_core.sim.env import make_env
+    from abc_core.train.placements import PlacementRenders
+
+    with_poses = make_cache(tmp_path / "data", poses=True)
+    stats = environment_stats(with_poses[0], "position")
+    renders = PlacementRenders.render("bottles:bottles=1", 3, 32, "position", stats)
+    env = make_env("bottles", render=False, bottles=1)
+    truth = np.stack([env.reset(PLACEMENT_SEED + i)["environment_state"][:3] for i in range(3)])
+    assert np.allclose(stats.unnormalize(renders.targets.astype(np.float64)), truth, atol=1e-5)
+    assert renders.views["top"].shape == (3, 32, 32, 3) and renders.views["top"].std() > 5
+    data = {"images": torch.zeros(2, 3, 3, 32, 32, dtype=torch.uint8), "environment_state": torch.zeros(2, 3),
+            "has_environment_state": torch.tensor([True, False])}
+    batch = renders.vision_batch(data, 4, np.random.default_rng(0), None)
+    assert batch["images"].shape == (6, 3, 3, 32, 32) and batch["has_environment_state"].tolist() == [True, False,
+                                                                                                    *[True] * 4]
+    assert all(any(torch.equal(batch["environment_state"][k], torch.from_numpy(t)) for t in renders.targets)
+               for k in range(2, 6))
+    with pytest.raises(ValueError, match="placement renders of bottles:bottles=1: environment state 9 wide"):
+        PlacementRenders.render("bottles:bottles=1", 1, 32, "position_axis", stats)
+
+    policy = replace(MICRO, aux_state_weight=1.0, conditioning="adaln", environment_target="position")
+    plain = replace(job(tmp_path, with_poses, steps=2, vision_steps=2, checkpoint_every=2), policy=policy)
+    rendered = replace(plain, run_id="renders", run_dir=str(tmp_path / "renders"), train=replace(
+        plain.train, placement_renders=3, placement_task="bottles:bottles=1", placement_batch=2))
+    assert train(rendered, progress=False)["applied"]["placement_renders"] == 3
+    assert train(plain, progress=False)["applied"]["placement_renders"] == 0
+    assert changed_from(weights(tmp_path / "run", 2), weights(tmp_path / "renders", 2), "vision.")
+    with pytest.raises(ValueError, match="vision_steps"):
+        TrainConfig(placement_renders=3, placement_task="bottles")
+
+
 def test_a_vision_stage_needs_adaln_and_goes_without_where_the_data_has_no_environment_state(tmp_path, cache):
     with_state = make_cache(tmp_path / "data", environment=True)
     xattn = replace(job(tmp_path, with_state, vision_steps=2), policy=replace(MICRO, aux_state_weight=1.0))

@@ -142,13 +142,16 @@ def _probe_size(video: Path) -> tuple[int, int]:
         return s.width, s.height
 
 
+ENCODER = EncoderSettings(crf=20, threads=1)  #: each camera's MP4, as the recorder writes it
+
+
 class EpisodeRecorder:
     """Streams one episode to `root/<task>/episode_<id>`: `add` a step at a time (the camera frames, state and
     action of that step), then `finish` with the metadata. Everything goes to a temp folder that is renamed into
     place at the end, so a crash leaves no half episode; `abort` (or leaving a `with` block on an error) cleans up."""
 
     def __init__(self, root: Path, episode_id: str, task: str,
-                 encoder: EncoderSettings = EncoderSettings(crf=20, threads=1)):
+                 encoder: EncoderSettings = ENCODER):
         self.episode_id, self.task = episode_id, task
         self.final = episode_folder(Path(root) / check_id("task folder", task), episode_id)
         self.final.parent.mkdir(parents=True, exist_ok=True)
@@ -237,7 +240,7 @@ def write_episode(
     frames: Iterable[Frames],
     interventions: np.ndarray | None = None,
     environment_state: np.ndarray | None = None,
-    encoder: EncoderSettings = EncoderSettings(crf=20, threads=1),
+    encoder: EncoderSettings = ENCODER,
     **meta,
 ) -> Path:
     """Write one whole episode folder `root/<task>/episode_<id>` atomically (see `EpisodeRecorder`)."""

@@ -8,9 +8,11 @@ import os
 #: evaluation trials (sim-eval, the sweep, a DAgger round's before and after, the benchmarks) from EVAL_SEED,
 #: DAgger rollouts from DAGGER_SEED, a block of DAGGER_BLOCK seeds per round; deployments on the simulated station
 #: (`abc robot run`, then `abc real-eval run` and `abc robot dagger` each STATION_BLOCK further) from STATION_SEED,
-#: beyond the first 980 rounds' blocks.
+#: beyond the first 980 rounds' blocks; placement renders for a vision stage (first frames only) from PLACEMENT_SEED,
+#: far beyond the station's blocks.
 DEMO_SEED, EVAL_SEED, DAGGER_SEED, DAGGER_BLOCK = 0, 10_000, 20_000, 1000
 STATION_SEED, STATION_BLOCK = 1_000_000, 100_000
+PLACEMENT_SEED = 500_000_000
 
 
 def offscreen_backend() -> str:

@@ -130,3 +130,21 @@ def render_rollout(task: str, seed: int, path: Path, style_name: str = "careful"
     if strip is not None:
         video.write_strip(strip)
     return info
+
+
+def render_placements(task: str, seeds: range, image_size: int = layout.IMAGE_SIZE, render_profile: str = "fast",
+                      **task_options) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The first frame of `task` at each of `seeds`' placements, as a demonstration records it (both arms at home)
+    but without an expert run: per camera role (N, S, S, 3) uint8 images, and the objects' poses (N, 7 × objects)."""
+    env = make_env(task, seeds[0], render_profile, image_size, **task_options)
+    views: dict[str, list[np.ndarray]] = {role: [] for role in layout.CAMERA_ROLES}
+    poses = []
+    try:
+        for seed in seeds:
+            obs = env.reset(seed)
+            for role in views:
+                views[role].append(obs["images"][role])
+            poses.append(obs["environment_state"])
+    finally:
+        env.close()
+    return {role: np.stack(v) for role, v in views.items()}, np.stack(poses)

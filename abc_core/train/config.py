@@ -81,6 +81,13 @@ class TrainConfig:
                                    "conditioning); then it is frozen, its features are computed once per frame and "
                                    "the rest of the run trains the policy on them, without decoding an image; 0: "
                                    "one stage, all trained together")
+    placement_renders: int = setting(0, "with a vision stage: this many first frames of placement_task rendered at "
+                                        "placements no demonstration or trial uses, with the objects' poses as "
+                                        "targets, are mixed into its batches (rendered before the stage, their CPU "
+                                        "time counted in the budget); 0: none")
+    placement_task: str | None = setting(None, "the sim task the data was recorded from, as sim-eval names it "
+                                               "(bottles:bottles=1), for placement_renders")
+    placement_batch: int = setting(16, "placement renders added to each vision-stage batch")
     freeze_vision: bool | None = setting(None, "train the policy on the frozen vision encoder's features from the "
                                                "first step (adaln conditioning); none: frozen when continuing a "
                                                "policy whose encoder a vision stage froze, else trained")
@@ -124,6 +131,13 @@ class TrainConfig:
         if self.vision_steps and self.freeze_vision:
             raise ValueError(f"vision_steps {self.vision_steps} with freeze_vision: a vision stage trains the encoder "
                              "that freeze_vision keeps frozen")
+        if self.placement_renders < 0 or self.placement_batch < 1:
+            raise ValueError(f"placement_renders {self.placement_renders}, placement_batch {self.placement_batch}: "
+                             "expected >= 0 and >= 1")
+        if self.placement_renders and not (self.vision_steps and self.placement_task):
+            raise ValueError(f"placement_renders {self.placement_renders}: they feed a vision stage, which needs "
+                             f"vision_steps (here {self.vision_steps}) and placement_task (here "
+                             f"{self.placement_task!r}, the sim task the data was recorded from)")
         if self.start_steps < 1:
             raise ValueError(f"start_steps {self.start_steps}: expected >= 1")
         if self.threads is not None and self.threads < 1:

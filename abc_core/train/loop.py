@@ -44,6 +44,7 @@ from abc_core.sim.tool_space import dimension_names
 from abc_core.train.checkpoint import EMA_WEIGHTS, latest, load_checkpoint, save_checkpoint, step_dir
 from abc_core.train.config import TrainConfig
 from abc_core.train.job import TrainJob
+from abc_core.train.placements import PlacementRenders
 from abc_core.workspace import remove_stale_temps
 
 log = logging.getLogger(__name__)
@@ -488,6 +489,8 @@ class Trainer:
                                      environment_target=self.policy.config.environment_target)
         self.norm, self.environment = norm, environment
         train_set, val_set, batches = self._data()
+        self.placements = self._placements()
+        applied["placement_renders"] = len(self.placements) if self.placements else 0
         applied["frames_in_memory_gb"] = round(sum(p.frame_bytes for p in [*train_set.datasets, val_set]
                                                    if p.keeps_frames) / 2 ** 30, 3)
         if self.main:  # the run folder says what it trains on: a DAgger round continues from it
@@ -513,6 +516,9 @@ class Trainer:
             vision_only = self._in_vision_stage
             for micro in range(cfg.accumulate):
                 batch = to_device(next(batches), self.device)
+                if vision_only and self.placements:
+                    batch = self.placements.vision_batch(batch, cfg.placement_batch, np.random.default_rng(
+                        [cfg.seed, self.rank, self.position]), augmentation(cfg))
                 draws = self.draws(self.position)
                 sync = micro == cfg.accumulate - 1 or self.world == 1
                 with (nullcontext() if sync else self.model.no_sync()), autocast(cfg, self.device):
@@ -579,6 +585,22 @@ class Trainer:
                 log.warning("%s: no environment state to train the vision stage on: training in one stage",
                             job.run_id)
             self.vision_steps = 0
+
+    def _placements(self) -> PlacementRenders | None:
+        """The vision stage's placement renders, where the run asks for them and the stage is still to run. Their
+        CPU time counts in the run's as training's does."""
+        cfg = self.cfg
+        if not cfg.placement_renders or not self._in_vision_stage:
+            return None
+        start = time.process_time()
+        config = self.policy.config
+        renders = PlacementRenders.render(cfg.placement_task, cfg.placement_renders, config.image_size,
+                                          config.environment_target, self.environment, self.progress)
+        self.cpu_s += time.process_time() - start
+        if self.main:
+            log.info("%s: %d placement renders of %s for the vision stage in %.0f CPU-s", self.job.run_id,
+                     len(renders), cfg.placement_task, time.process_time() - start)
+        return renders
 
     def _data(self, features: dict[str, np.ndarray] | None = None) -> tuple[Mixture, ChunkDataset, Iterator[dict]]:
         """The training mixture, the validation set and the batch iterator from the current data position: of
