@@ -9,8 +9,8 @@ trial capped at `--seconds` of sim time. `--privileged` trains the privileged-st
 bottles' starting poses in place of images, same head, loss, sampler and runner, same CPU budget on the other
 core) and scores it at the full budget on the same seeds: it tells a vision failure from a control failure.
 Printed: mean progress and strict success with its 95 % interval (Wilson) per policy, the share of the expert's
-progress, the losses at each checkpoint and how far its environment-state readout puts the bottle at the
-validation episodes' first frames (cm), the time each stage took and the machine's load; `--plot` gets strict
+progress, the losses at each checkpoint and how far its environment-state readout puts the bottle in the
+held-out trials' first frames (cm), the time each stage took and the machine's load; `--plot` gets strict
 success against CPU-minutes as a PNG. `--fit-trials N` scores the last checkpoint on N demonstration seeds too
 (what it fits, beside what it generalizes to). `--home DIR` keeps the workspace: a rerun resumes. For an
 ablation, `--train JSON` and `--policy JSON` change settings of the recipe and fields of the preset, and
@@ -102,14 +102,16 @@ def trial_results(catalog, checkpoint_id: str, spec: str, seed: int, trials: int
         "AND status = 'scored' AND seed >= ? AND seed < ? ORDER BY seed", [checkpoint_id, spec, seed, seed + trials])]
 
 
-def first_frame_error(folder: str, train: list, val: list) -> str:
-    """How far (cm, RMS over `val`'s episodes, in x and y) the checkpoint's environment-state readout puts the
-    bottle at each episode's first frame, where the policy must find it before it has moved it: what its vision
-    knows of where to reach. "-" where the policy has no readout."""
+def first_frame_error(folder: str, train: list, spec: str, trials: int) -> str:
+    """How far (cm, RMS over the held-out trials, in x and y) the checkpoint's environment-state readout puts the
+    bottle in each trial's first frame, rendered as a demonstration records it (both arms at home): where the
+    policy must find it before it has moved, what its vision knows of where to reach. "-" where the policy has no
+    readout."""
     import torch
 
-    from abc_core.data.dataset import ChunkDataset, DataConfig, environment_of, environment_stats
+    from abc_core.data.dataset import environment_stats
     from abc_core.train import load_checkpoint
+    from abc_core.train.placements import PlacementRenders
 
     torch.set_num_threads(1)
     saved = load_checkpoint(folder)
@@ -117,13 +119,11 @@ def first_frame_error(folder: str, train: list, val: list) -> str:
     if not c.aux_state_weight:
         return "-"
     stats = environment_stats(train, c.environment_target)  # what the run normalized its target with
-    data = ChunkDataset(val, saved.norm, DataConfig(image_size=c.image_size, action_space=c.action_space))
-    starts = np.cumsum([0] + [e.steps for e in val])[:-1]
+    held = PlacementRenders.render(spec, trials, c.image_size, c.environment_target, stats, first_seed=EVAL_SEED)
     with torch.no_grad():
-        summaries = torch.cat([policy.summaries(data[int(i)]["images"][None])[0] for i in starts])
-        estimate = stats.unnormalize(policy.aux_state(summaries.flatten(1)).double().numpy())
-    truth = np.stack([environment_of(e, c.environment_target)[e.start] for e in val])
-    x, y = 100 * np.sqrt(np.mean((estimate[:, :2] - truth[:, :2]) ** 2, axis=0))  # every target begins x, y, z
+        estimate = policy.aux_state(policy.summaries(held.images(np.arange(trials)))[0].flatten(1))
+    error = stats.unnormalize(estimate.double().numpy()) - stats.unnormalize(held.targets.astype(np.float64))
+    x, y = 100 * np.sqrt(np.mean(error[:, :2] ** 2, axis=0))  # every target begins x, y, z
     return f"{x:.1f}, {y:.1f}"
 
 
@@ -213,8 +213,7 @@ def main() -> None:
         catalog = Catalog(Workspace.from_env().catalog_path)
         prompt = catalog.rows("SELECT any_value(prompt) AS p FROM usable_episodes WHERE dataset = ?", [dataset])[0]["p"]
 
-        train, val = ([EpisodeRef(**r) for r in catalog.select_episodes(datasets=[dataset], split=split)]
-                      for split in ("train", "val"))
+        train = [EpisodeRef(**r) for r in catalog.select_episodes(datasets=[dataset], split="train")]
 
         t0 = time.perf_counter()
         ablation = None
@@ -272,7 +271,7 @@ def main() -> None:
             path = catalog.rows("SELECT path FROM checkpoints WHERE checkpoint_id = ?", [c["checkpoint_id"]])
             table.add_row(c["checkpoint_id"], f"{c['cpu_s'] / 60:.1f}", str(c["step"]),
                           *(f"{v:.4f}" if v is not None else "-" for v in values),
-                          first_frame_error(path[0]["path"], train, val), *cells(s))
+                          first_frame_error(path[0]["path"], train, spec, args.trials), *cells(s))
         if seen:
             s = success(trial_results(catalog, chosen[-1]["checkpoint_id"], spec, DEMO_SEED, seen))
             table.add_row(f"{chosen[-1]['checkpoint_id']} on {seen} demonstration seeds", "", "", "", "", "", "",

@@ -47,20 +47,22 @@ class PlacementRenders:
     targets: np.ndarray  #: (N, environment width) float32, normalized with the run's environment stats
 
     @classmethod
-    def render(cls, task: str, count: int, image_size: int, target: str, stats: Stats,
-               progress: bool = False) -> PlacementRenders:
-        """`count` renders of `task` (a sim-eval spec, "bottles:bottles=1"), resized to `image_size` as the
-        training cache's frames are, their poses as `target` (layout.ENVIRONMENT_TARGETS) normalized by `stats`."""
+    def render(cls, task: str, count: int, image_size: int, target: str, stats: Stats, progress: bool = False,
+               first_seed: int | None = None) -> PlacementRenders:
+        """`count` renders of `task` (a sim-eval spec, "bottles:bottles=1") from seed `first_seed` on
+        (PLACEMENT_SEED by default), resized to `image_size` as the training cache's frames are, their poses as
+        `target` (layout.ENVIRONMENT_TARGETS) normalized by `stats`."""
         from abc_core.sim import PLACEMENT_SEED
         from abc_core.sim.demos import render_placements
         from abc_core.sim.tasks import parse_task
 
         name, options = parse_task(task)
+        first = PLACEMENT_SEED if first_seed is None else first_seed
         parts, targets = {role: [] for role in layout.CAMERA_ROLES}, []
         with tempfile.TemporaryDirectory() as tmp, tqdm(total=count, desc=f"placement renders ({task})",
                                                          unit="frame", disable=not progress) as bar:
             for start in range(0, count, CHUNK):
-                seeds = range(PLACEMENT_SEED + start, PLACEMENT_SEED + min(count, start + CHUNK))
+                seeds = range(first + start, first + min(count, start + CHUNK))
                 views, poses = render_placements(name, seeds, **options)
                 env = layout.environment_target(poses, target)
                 if env.shape[1] != len(stats.mean):
@@ -81,17 +83,23 @@ class PlacementRenders:
         """A vision-stage batch: `batch`'s images and environment states, and `count` renders drawn by `rng`
         (augmented like the training images) after them. Only what the vision stage's loss reads is kept."""
         picks = rng.choice(len(self), size=count, replace=count > len(self))
+        device = batch["images"].device
+        return {
+            "images": torch.cat([batch["images"], self.images(picks, rng, augment).to(device)]),
+            "environment_state": torch.cat([batch["environment_state"],
+                                            torch.from_numpy(self.targets[picks]).to(device)]),
+            "has_environment_state": torch.cat([batch["has_environment_state"],
+                                                torch.ones(count, dtype=torch.bool, device=device)]),
+        }
+
+    def images(self, picks: np.ndarray, rng: np.random.Generator | None = None,
+               augment: AugmentConfig | None = None) -> torch.Tensor:
+        """(len(picks), cameras, 3, S, S) uint8: the renders at `picks` as a policy takes them, augmented by `rng`
+        where `augment` is given."""
         images = []
         for i in picks:
             views = {role: frames[i] for role, frames in self.views.items()}
             if augment is not None:
                 views = augment_views(views, rng, augment)
             images.append(np.stack([views[r] for r in layout.CAMERA_ROLES]).transpose(0, 3, 1, 2))
-        device = batch["images"].device
-        return {
-            "images": torch.cat([batch["images"], torch.from_numpy(np.stack(images)).to(device)]),
-            "environment_state": torch.cat([batch["environment_state"],
-                                            torch.from_numpy(self.targets[picks]).to(device)]),
-            "has_environment_state": torch.cat([batch["has_environment_state"],
-                                                torch.ones(count, dtype=torch.bool, device=device)]),
-        }
+        return torch.from_numpy(np.stack(images))
