@@ -2,7 +2,7 @@
 recorded from, rendered at placements that no demonstration or evaluation trial uses (seeds from PLACEMENT_SEED),
 each with the objects' poses as its environment-state target. A hundred demonstrations hold a hundred placements,
 and an encoder trained on them alone learns those; at the first frame, where only the images say where to reach,
-the renders add as many more as asked for, at about 25 ms of CPU each."""
+the renders add as many more as asked for, at about 22 ms each with their encodes (3000 in 66 s here)."""
 
 from __future__ import annotations
 
