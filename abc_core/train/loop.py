@@ -623,6 +623,7 @@ class Trainer:
         moving average too, their features of every frame of `image_sets` are computed (from the frames they keep
         in memory, where they do), and the data becomes those features."""
         self.policy.freeze_vision()
+        self.placements = None  # only the vision stage draws them
         if self.ema is not None:  # the average then holds the very encoder the features come from
             for name in ("vision", "aux_state"):
                 if hasattr(self.policy, name):
