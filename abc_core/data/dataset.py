@@ -207,12 +207,7 @@ class ChunkDataset(Dataset):
 
     def _decoded(self, uri: str, steps: Sequence[int]) -> dict[str, np.ndarray]:
         """Per camera role, (N, S, S, 3) frames at `steps`, at the model's size."""
-        size = self.config.image_size
-        views = POOL.get(uri).frames(steps)
-        if next(iter(views.values())).shape[1] != size:
-            views = {r: np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in v])
-                     for r, v in views.items()}
-        return views
+        return {r: resized(v, self.config.image_size) for r, v in POOL.get(uri).frames(steps).items()}
 
     def frames(self, uri: str) -> np.ndarray:
         """(T, cameras, S, S, 3): every frame of the episode at `uri` at the model's size, unaugmented (decoded in
@@ -234,6 +229,14 @@ class ChunkDataset(Dataset):
             views = augment_views(views, np.random.default_rng([self.config.seed, epoch, index]), self.config.augment)
         images = np.stack([views[r] for r in layout.CAMERA_ROLES]).transpose(0, 3, 1, 2)  # (3 cams, C, H, W)
         return {"images": torch.from_numpy(np.ascontiguousarray(images))}
+
+
+def resized(frames: np.ndarray, size: int) -> np.ndarray:
+    """(N, H, W, 3) frames at (N, size, size, 3), as the training data takes a cache's frames at the model's size
+    (area interpolation); frames already that size are returned as they are."""
+    if frames.shape[1] == size:
+        return frames
+    return np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames])
 
 
 def _recent(store: OrderedDict, key: str, load, keep: int = 256):

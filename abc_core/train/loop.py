@@ -596,10 +596,11 @@ class Trainer:
         config = self.policy.config
         renders = PlacementRenders.render(cfg.placement_task, cfg.placement_renders, config.image_size,
                                           config.environment_target, self.environment, self.progress)
-        self.cpu_s += time.process_time() - start
+        spent = time.process_time() - start
+        self.cpu_s += spent
         if self.main:
             log.info("%s: %d placement renders of %s for the vision stage in %.0f CPU-s", self.job.run_id,
-                     len(renders), cfg.placement_task, time.process_time() - start)
+                     len(renders), cfg.placement_task, spent)
         return renders
 
     def _data(self, features: dict[str, np.ndarray] | None = None) -> tuple[Mixture, ChunkDataset, Iterator[dict]]:

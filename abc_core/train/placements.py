@@ -10,13 +10,13 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from abc_core import layout
 from abc_core.data.augment import AugmentConfig, augment_views
+from abc_core.data.dataset import resized
 from abc_core.data.norm import Stats
 from abc_core.formats import recorder
 from abc_core.video.decode import iter_video
@@ -70,8 +70,7 @@ class PlacementRenders:
                                      f"{target!r}, the training data's is {len(stats.mean)}: is {task} the task it "
                                      "was recorded from?")
                 for role, frames in as_cached(views, Path(tmp)).items():
-                    parts[role].append(np.stack([cv2.resize(f, (image_size, image_size), interpolation=cv2.INTER_AREA)
-                                                 for f in frames]) if frames.shape[1] != image_size else frames)
+                    parts[role].append(resized(frames, image_size))
                 targets.append(stats.normalize(env).astype(np.float32))
                 bar.update(len(seeds))
         return cls({role: np.concatenate(p) for role, p in parts.items()}, np.concatenate(targets))
