@@ -118,7 +118,7 @@ def first_frame_error(folder: str, train: list, spec: str, trials: int) -> str:
     policy, c = saved.policy.eval(), saved.policy.config
     if not c.aux_state_weight:
         return "-"
-    stats = environment_stats(train, c.environment_target)  # what the run normalized its target with
+    stats = environment_stats(train, c.environment_target, c.environment_at)  # what the run normalized it with
     held = PlacementRenders.render(spec, trials, c.image_size, c.environment_target, stats, first_seed=EVAL_SEED)
     with torch.no_grad():
         estimate = policy.aux_state(policy.summaries(held.images(np.arange(trials)))[0].flatten(1))

@@ -282,7 +282,9 @@ def test_k_flow_draws_share_one_encoding_and_average_their_losses(monkeypatch, c
     """k draws per sample: the encoder runs once per observation, and the loss is the mean of the k losses each
     draw would give alone (the same draws, with the same weights, in a one-draw policy)."""
     torch.manual_seed(0)
-    policy = micro_policy(flow_draws=4, conditioning=conditioning)
+    reads_estimate = {"environment_input": True, "aux_state_weight": 1.0, "environment_dim": 3}
+    policy = micro_policy(flow_draws=4, conditioning=conditioning,
+                          **(reads_estimate if conditioning == "estimate" else {}))
     data = batch(b=6)
     draws = policy.draw(6, torch.Generator().manual_seed(5))
     assert draws.noise.shape == (6, 4, 8, 14) and draws.t.shape == (6, 4) and draws.operator.shape == (6,)

@@ -395,3 +395,75 @@ def test_a_vision_stage_needs_adaln_and_goes_without_where_the_data_has_no_envir
     summary = train(replace(job(tmp_path, cache, name="robot", steps=2, vision_steps=1), policy=policy),
                     progress=False)
     assert summary["applied"]["vision_steps"] == 0
+
+
+def test_a_start_holding_policy_learns_to_see_from_renders_and_to_act_from_the_recorded_start(tmp_path, monkeypatch):
+    """environment_at start with estimate conditioning: the vision stage trains the encoder on placement renders
+    alone, the head then trains on each episode's recorded start (plus noise) and never reads a demonstration's
+    frame; run, the policy reads where the objects start from the episode's first observation and holds it."""
+    from abc_core import layout
+    from abc_core.data.dataset import ChunkDataset, DataConfig, environment_stats
+    from abc_core.data.norm import NormStats
+    from abc_core.eval.runner import ChunkingPolicy, estimate_environment, sample_chunk
+    from abc_core.robot.policy_server import BadRequest, ServedPolicy
+
+    with_poses = make_cache(tmp_path / "data", poses=True)
+    refs, norm_path = with_poses
+    norm = NormStats.load(norm_path)
+    stats = environment_stats(refs, "position", "start")  # over each episode's first step only
+    starts = np.stack([CacheEpisode(r.cache_uri).environment_state()[0, :3] for r in refs])
+    assert np.allclose(stats.mean, starts.mean(0))
+    data = ChunkDataset(refs, norm, DataConfig(image_size=32, images=False, environment_target="position",
+                                               environment_at="start"), stats)
+    assert torch.allclose(data[10]["environment_state"].double(), torch.from_numpy(stats.normalize(starts[0])))
+    assert not np.allclose(CacheEpisode(refs[0].cache_uri).environment_state()[10, :3], starts[0])
+
+    policy = replace(MICRO, aux_state_weight=1.0, conditioning="estimate", environment_input=True,
+                     p_true_environment=1.0, environment_at="start", environment_target="position",
+                     environment_noise=0.1)
+    run = replace(job(tmp_path, with_poses, steps=4, vision_steps=2, checkpoint_every=1, keep_best=10,
+                      placement_renders=3, placement_task="bottles:bottles=1", placement_batch=2), policy=policy)
+
+    def no_frames(*args):
+        raise AssertionError("a demonstration's frame was decoded")
+
+    monkeypatch.setattr(ChunkDataset, "_decoded", no_frames)
+    summary = train(run, progress=False)
+    assert summary["applied"]["placement_renders"] == 3 and summary["applied"]["frames_in_memory_gb"] == 0
+    w = {s: weights(tmp_path / "run", s) for s in range(1, 5)}
+    assert changed_from(w[1], w[2], "vision.") and not changed_from(w[1], w[2], "head.")
+    assert changed_from(w[3], w[4], "head.") and not changed_from(w[3], w[4], "vision.")
+    assert not any(k.startswith(("summary.", "pool.")) for k in w[4])  # the head reads no camera summary
+
+    saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "step_0000004")
+    model = saved.policy.eval()
+    draws = model.draw(64, torch.Generator().manual_seed(0))
+    assert 0.07 < draws.environment_jitter.std() < 0.13 and draws.true_environment.all()
+    rng = np.random.default_rng(0)
+    first, later = ({"images": {r: rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for r in layout.CAMERA_ROLES},
+                     "state": np.zeros(layout.DIM)} for _ in range(2))
+    runner = ChunkingPolicy(model, saved.norm, "prompt", horizon=1)
+    runner.act(first)
+    held = estimate_environment(model, first)
+    assert np.array_equal(runner.environment, held) and not np.allclose(estimate_environment(model, later), held)
+    runner.act(later)
+    runner.act(later)
+    assert np.array_equal(runner.environment, held) and runner.chunks == 3
+    chunks = [sample_chunk(model, saved.norm, o, "prompt", generator=torch.Generator().manual_seed(1),
+                           environment=held) for o in (first, later)]
+    assert np.array_equal(*chunks)  # given the held start, the images are not read
+    runner.reset()
+    assert runner.environment is None
+
+    served = ServedPolicy(tmp_path / "run" / "checkpoints" / "step_0000004", prompt="prompt")
+    assert served.metadata()["environment_at"] == "start"
+    reply = served.infer(first)
+    assert np.allclose(reply["environment"], held, atol=1e-6)
+    assert np.allclose(served.infer({**later, "environment": reply["environment"]})["environment"], held, atol=1e-6)
+    with pytest.raises(BadRequest, match="'environment': expected the 3 finite numbers"):
+        served.infer({**later, "environment": [0.0]})
+
+    with pytest.raises(ValueError, match="needs environment_input"):
+        replace(MICRO, aux_state_weight=1.0, conditioning="estimate")
+    with pytest.raises(ValueError, match="p_true_environment 0.5, expected 1"):
+        replace(policy, p_true_environment=0.5)

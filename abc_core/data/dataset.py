@@ -69,11 +69,15 @@ class DataConfig:
     action_space: str = "joint"
     #: what of the recorded environment state a sample carries (layout.ENVIRONMENT_TARGETS)
     environment_target: str = "pose"
+    #: "step": a sample carries its own step's environment state; "start": its episode's first step's
+    environment_at: str = "step"
 
     def __post_init__(self):
         if self.chunk < 1 or self.image_size < 8:
             raise ValueError(f"chunk {self.chunk} and image_size {self.image_size} must be >= 1 and >= 8")
         layout.check_environment_target(self.environment_target)
+        if self.environment_at not in ("step", "start"):
+            raise ValueError(f"environment_at {self.environment_at!r}: expected step or start")
         widths(self.action_space)
 
 
@@ -87,16 +91,16 @@ def environment_of(ep: EpisodeRef, target: str) -> np.ndarray | None:
         raise ValueError(f"episode {ep.episode_id} ({ep.cache_uri}): {e}") from None
 
 
-def environment_stats(episodes: Sequence[EpisodeRef], target: str = "pose") -> Stats | None:
+def environment_stats(episodes: Sequence[EpisodeRef], target: str = "pose", at: str = "step") -> Stats | None:
     """Normalization stats of the episodes' recorded environment state as `target` (each episode once, however
-    many windows of it are selected), None where none has one; an episode whose width differs from the first's is
-    an error that names it."""
+    many windows of it are selected), over every step or (`at` "start") each episode's first, None where none has
+    one; an episode whose width differs from the first's is an error that names it."""
     found, width = [], None
     for e in {e.cache_uri: e for e in episodes}.values():
         env = environment_of(e, target)
         if env is not None:
             width = width or env.shape[1]
-            found.append(checked_width(e, env, width))
+            found.append(checked_width(e, env, width)[: 1 if at == "start" else None])
     return column_stats(found)[0] if found else None
 
 
@@ -181,7 +185,8 @@ class ChunkDataset(Dataset):
     def _environment_at(self, ep: EpisodeRef, k: int) -> dict:
         env = _recent(self._environment, ep.cache_uri, lambda: environment_of(ep, self.config.environment_target))
         width = len(self.environment.mean)
-        row = np.zeros(width) if env is None else self.environment.normalize(checked_width(ep, env, width)[k])
+        at = 0 if self.config.environment_at == "start" else k
+        row = np.zeros(width) if env is None else self.environment.normalize(checked_width(ep, env, width)[at])
         return {"environment_state": torch.from_numpy(row.astype(np.float32)),
                 "has_environment_state": torch.tensor(env is not None)}
 

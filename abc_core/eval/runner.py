@@ -66,12 +66,8 @@ def to_joints(space: str, actions: np.ndarray, start14: np.ndarray) -> np.ndarra
     return np.stack(out) if out else np.zeros((0, layout.DIM))
 
 
-@torch.no_grad()
-def sample_chunk(policy: ABCPolicy, norm: NormStats, observation: dict, prompt: str, pinned: np.ndarray | None = None,
-                 steps: int = 10, generator: torch.Generator | None = None, device: str = "cpu") -> np.ndarray:
-    """One normalized action chunk (chunk, action width) for an observation ({"images": {role: (H, W, 3) uint8},
-    "state": (14,)}): the cameras encoded once, then `steps` Euler steps with `pinned` (d, action width), normalized
-    actions already being executed, held as the chunk's first d (inference-time RTC)."""
+def observed_images(policy: ABCPolicy, observation: dict, device: str = "cpu") -> torch.Tensor:
+    """(1, cameras, 3, S, S) uint8: an observation's camera images ({role: (H, W, 3) uint8}) at the policy's size."""
     size = policy.config.image_size
     views = []
     for role in layout.CAMERA_ROLES:
@@ -79,10 +75,32 @@ def sample_chunk(policy: ABCPolicy, norm: NormStats, observation: dict, prompt: 
         if image.shape[0] != size or image.shape[1] != size:
             image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
         views.append(image.transpose(2, 0, 1))
-    images = torch.from_numpy(np.stack(views)[None]).to(device)
+    return torch.from_numpy(np.stack(views)[None]).to(device)
+
+
+@torch.no_grad()
+def estimate_environment(policy: ABCPolicy, observation: dict, device: str = "cpu") -> np.ndarray:
+    """(environment_dim,) float32, normalized: the policy's environment-state readout of the observation's images
+    (for environment_at start: where the objects start, read from an episode's first observation)."""
+    summaries, _ = policy.summaries(observed_images(policy, observation, device))
+    return policy.aux_state(summaries.flatten(1))[0].float().cpu().numpy()
+
+
+@torch.no_grad()
+def sample_chunk(policy: ABCPolicy, norm: NormStats, observation: dict, prompt: str, pinned: np.ndarray | None = None,
+                 steps: int = 10, generator: torch.Generator | None = None, device: str = "cpu",
+                 environment: np.ndarray | None = None) -> np.ndarray:
+    """One normalized action chunk (chunk, action width) for an observation ({"images": {role: (H, W, 3) uint8},
+    "state": (14,)}): the cameras encoded once, then `steps` Euler steps with `pinned` (d, action width), normalized
+    actions already being executed, held as the chunk's first d (inference-time RTC). `environment`
+    (environment_dim,), normalized: the state the head is given in place of the images' estimate (a start state
+    held since the episode's first observation; with estimate conditioning the images are then not read)."""
     state = policy_state(policy.config.action_space, observation["state"])
     state = torch.from_numpy(norm.state.normalize(state).astype(np.float32))[None].to(device)
-    cond = policy.encode(images, state, [prompt])
+    given = None if environment is None else torch.from_numpy(np.asarray(environment, np.float32))[None].to(device)
+    blind = given is not None and policy.config.conditioning == "estimate"
+    images = None if blind else observed_images(policy, observation, device)
+    cond = policy.encode(images, state, [prompt], true_environment=given)
     prefix = torch.from_numpy(np.asarray(pinned, np.float32)[None]).to(device) if pinned is not None else None
     return policy.sample(cond, prefix, steps=steps, generator=generator)[0].cpu().numpy()
 
@@ -116,12 +134,17 @@ class ChunkingPolicy:
         self._command: np.ndarray | None = None  # the last joint targets sent (where tool-space IK starts)
         self._generator = torch.Generator().manual_seed(self.seed)
         self.chunks = 0
+        #: with environment_at start: the objects' start, estimated from the episode's first observation
+        self.environment: np.ndarray | None = None
 
     def _replan(self, observation: dict) -> None:
         pinned = list(self._queue)[: self.prefix]
         prompt = compose_prompt(self.prompt, self.operator, self.subtask)
+        c = self.policy.config
+        if c.environment_input and c.environment_at == "start" and self.environment is None:
+            self.environment = estimate_environment(self.policy, observation, self.device)
         chunk = sample_chunk(self.policy, self.norm, observation, prompt, np.stack(pinned) if pinned else None,
-                             self.steps, self._generator, self.device)
+                             self.steps, self._generator, self.device, self.environment)
         self._queue = deque([*pinned, *chunk[len(pinned): len(pinned) + self.horizon]])
         self.chunks += 1
 

@@ -28,8 +28,12 @@ if TYPE_CHECKING:
     from abc_core.models.vla import VLAConfig
 
 #: how the images reach the head: "xattn", pooled tokens its blocks cross-attend to; "adaln", camera summaries in
-#: its AdaLN conditioning vector only; "both"
-CONDITIONINGS = ("xattn", "adaln", "both")
+#: its AdaLN conditioning vector only; "both"; "estimate", only through the environment-state estimate read from
+#: them (environment_input), so the head acts on a few supervised numbers and cannot fit the demonstrations' pixels
+CONDITIONINGS = ("xattn", "adaln", "both", "estimate")
+#: when the environment-state target is taken: "step", each sample's own step; "start", its episode's first step
+#: (where the objects start), which a runner estimates once, from an episode's first observation, and holds
+ENVIRONMENT_AT = ("step", "start")
 BACKBONES = {"vit": ViTConfig, "resnet": ResNetConfig}
 
 
@@ -83,6 +87,10 @@ class PolicyConfig:
     #: in training, the head is given the recorded state in place of the estimate with this probability (teacher
     #: forcing: it learns to act on the objects' poses before the estimate is good, and to trust the estimate after)
     p_true_environment: float = 0.5
+    environment_at: str = "step"  #: one of ENVIRONMENT_AT
+    #: std of the Gaussian noise (normalized units) added to the recorded state where the head is given it in
+    #: training, so that it learns to act on an estimate that is that far off
+    environment_noise: float = 0.0
     vision_weights: str | None = None  #: DINOv3 or CLIP weights file the vision encoder starts from
     text_weights: str | None = None  #: a CLIP folder (weights, vocab.json, merges.txt); None: the built-in encoder
     text_dims: tuple[int, int, int, int] | None = None  #: CLIP text (vocab, width, depth, context), once loaded
@@ -119,6 +127,17 @@ class PolicyConfig:
             raise ValueError("environment_input needs aux_state_weight > 0: the estimate it conditions on is trained "
                              "by that loss")
         layout.check_environment_target(self.environment_target)
+        if self.conditioning == "estimate" and not self.environment_input:
+            raise ValueError("conditioning 'estimate' needs environment_input: the head reads the images only "
+                             "through the environment-state estimate")
+        if self.environment_at not in ENVIRONMENT_AT:
+            raise ValueError(f"environment_at {self.environment_at!r}: expected one of {', '.join(ENVIRONMENT_AT)}")
+        if self.environment_at == "start" and self.environment_input and self.p_true_environment != 1:
+            raise ValueError(f"environment_at start with environment_input: p_true_environment "
+                             f"{self.p_true_environment}, expected 1 (the head is trained on the recorded start, and "
+                             "run on the estimate a runner holds from the episode's first observation)")
+        if self.environment_noise < 0:
+            raise ValueError(f"environment_noise {self.environment_noise}: expected >= 0")
         if not 0 <= self.p_true_environment <= 1:
             raise ValueError(f"p_true_environment {self.p_true_environment}: expected a probability")
         if self.vision_weights and self.vision.kind != "vit":
@@ -261,6 +280,7 @@ class Draws:
     operator: torch.Tensor  # (B,) bool: append the operator id
     subtask: torch.Tensor  # (B,) bool: append the subtask
     true_environment: torch.Tensor  # (B,) bool: condition on the recorded environment state, not the estimate
+    environment_jitter: torch.Tensor  # (B, environment_dim): noise added to that recorded state (environment_noise)
 
     def rows(self, start: int, stop: int) -> Draws:
         return Draws(*(getattr(self, f)[start:stop] for f in self.__dataclass_fields__))
@@ -315,7 +335,9 @@ class FlowPolicy(nn.Module):
                      operator=torch.rand(b, generator=generator) < c.p_operator,
                      subtask=torch.rand(b, generator=generator) < c.p_subtask,
                      true_environment=torch.rand(b, generator=generator) < c.p_true_environment
-                     if c.environment_input else torch.zeros(b, dtype=torch.bool))
+                     if c.environment_input else torch.zeros(b, dtype=torch.bool),
+                     environment_jitter=c.environment_noise * torch.randn(b, c.environment_dim, generator=generator)
+                     if c.environment_input and c.environment_noise else torch.zeros(b, c.environment_dim))
 
     def flow_inputs(self, actions: torch.Tensor, draws: Draws) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
                                                                           torch.Tensor]:
@@ -403,9 +425,9 @@ class ABCPolicy(FlowPolicy):
         self.proprio = nn.Sequential(nn.Linear(c.state_dim, d), nn.SiLU(), nn.Linear(d, d))
         self.no_proprio = nn.Parameter(torch.zeros(d))  # stands in for a dropped state
         inputs = 2 * d + (d if c.environment_input else 0)
-        if c.conditioning != "adaln":
+        if c.conditioning in ("xattn", "both"):
             self.pool = AttentionPool(d, vw, c.head.heads, c.queries_per_image, c.cameras)
-        if c.conditioning != "xattn":
+        if c.conditioning in ("adaln", "both"):
             self.summary = nn.Linear(self.vision.summary_width, d)
             self.camera = nn.Parameter(torch.randn(c.cameras, d) * 0.02)
             inputs += c.cameras * d
@@ -418,7 +440,7 @@ class ABCPolicy(FlowPolicy):
                                            nn.Linear(d, c.environment_dim))
         if c.environment_input:
             self.environment = nn.Sequential(nn.Linear(c.environment_dim, d), nn.SiLU(), nn.Linear(d, d))
-        self.head = ActionHead(c.head, c.action_dim, c.chunk, cross=c.conditioning != "adaln")
+        self.head = ActionHead(c.head, c.action_dim, c.chunk, cross=c.conditioning in ("xattn", "both"))
         self._prompt_cache: dict[str, torch.Tensor] = {}
 
     def prompt_embeddings(self, prompts: list[str]) -> torch.Tensor:
@@ -451,33 +473,41 @@ class ABCPolicy(FlowPolicy):
                drop_proprio: torch.Tensor | None = None, true_environment: torch.Tensor | None = None,
                features: torch.Tensor | None = None) -> Conditioning:
         """images (B, cameras, 3, H, W) uint8 or float in [0, 1]; state (B, state_dim) normalized;
-        `true_environment` (B, environment_dim), in training: the recorded state the head is given in place of
-        the estimate, in the rows where it is not NaN; `features` (B, cameras, summary width): the summaries of a
-        frozen encoder, computed beforehand, in place of the images (adaln conditioning only: no tokens)."""
-        if features is None:
-            cls, patches = self.summaries(images)
-        elif self.config.conditioning != "adaln":
-            raise ValueError(f"precomputed vision features carry the summaries only: conditioning "
-                             f"{self.config.conditioning!r} needs the images")
-        else:
+        `true_environment` (B, environment_dim): the state the head is given in place of the estimate, in the rows
+        where it is not NaN (in training the recorded one; a runner's estimate held since the episode's start);
+        `features` (B, cameras, summary width): the summaries of a frozen encoder, computed beforehand, in place of
+        the images (no tokens: adaln or estimate conditioning). With `estimate` conditioning and the state given
+        in every row, no images are needed (None)."""
+        c = self.config
+        if features is not None:
+            if c.conditioning in ("xattn", "both"):
+                raise ValueError(f"precomputed vision features carry the summaries only: conditioning "
+                                 f"{c.conditioning!r} needs the images")
             cls, patches = features, None
-        b, cams = cls.shape[:2]
-        flat = cls.reshape(b, -1)  # (B, cameras · summary width)
+        elif images is not None:
+            cls, patches = self.summaries(images)
+        elif c.conditioning == "estimate" and true_environment is not None and not true_environment.isnan().any():
+            cls = patches = None
+        else:
+            raise ValueError(f"no images: only a policy with estimate conditioning, given the environment state in "
+                             f"every row, acts without them (conditioning {c.conditioning!r})")
+        flat = None if cls is None else cls.flatten(1)  # (B, cameras · summary width)
         parts = [self.text_proj(self.prompt_embeddings(prompts))]
         proprio = self.proprio(state)
         if drop_proprio is not None:
             proprio = torch.where(drop_proprio[:, None], self.no_proprio.expand_as(proprio), proprio)
         parts.append(proprio)
-        estimate = self.aux_state(flat) if self.config.aux_state_weight else None
-        if self.config.environment_input:
+        estimate = self.aux_state(flat) if c.aux_state_weight and flat is not None else None
+        if c.environment_input:
             given = estimate
             if true_environment is not None:
-                given = torch.where(true_environment.isnan(), estimate, true_environment)
+                given = true_environment if estimate is None else torch.where(true_environment.isnan(), estimate,
+                                                                               true_environment)
             parts.append(self.environment(given))
         memory = None
-        if self.config.conditioning != "adaln":
-            memory = self.pool(patches.reshape(b, cams, *patches.shape[1:]))
-        if self.config.conditioning != "xattn":
+        if c.conditioning in ("xattn", "both"):
+            memory = self.pool(patches.reshape(*cls.shape[:2], *patches.shape[1:]))
+        if c.conditioning in ("adaln", "both"):
             summaries = self.summary(cls) + self.camera
             parts = [summaries.flatten(1), *parts]
         return Conditioning(self.cond(torch.cat(parts, dim=-1)), memory, flat, estimate)
@@ -521,11 +551,12 @@ class ABCPolicy(FlowPolicy):
                 shutil.copyfile(source if source.is_file() else Path(vocabulary_from) / name, folder / name)
 
     def teacher_environment(self, batch: dict, draws: Draws) -> torch.Tensor | None:
-        """(B, environment_dim): the recorded environment state where the head is to be given it in place of the
-        estimate (its draw says so and the sample has one), NaN elsewhere; None without environment_input."""
+        """(B, environment_dim): the recorded environment state, plus its draw's environment_noise, where the head
+        is to be given it in place of the estimate (its draw says so and the sample has one), NaN elsewhere; None
+        without environment_input."""
         if not self.config.environment_input or "environment_state" not in batch:
             return None
-        target = batch["environment_state"]
+        target = batch["environment_state"] + draws.environment_jitter.to(batch["environment_state"].device)
         use = draws.true_environment.to(target.device) & batch["has_environment_state"].to(target.device)
         return torch.where(use[:, None], target, torch.full_like(target, float("nan")))
 
@@ -534,7 +565,7 @@ class ABCPolicy(FlowPolicy):
         c, terms = self.config, []
         if c.aux_action_weight:
             terms.append(c.aux_action_weight * self.aux_loss(cond, batch).mean())
-        if c.aux_state_weight and "environment_state" in batch and not self.vision_frozen:
+        if cond.environment is not None and "environment_state" in batch and not self.vision_frozen:
             terms.append(c.aux_state_weight * self.aux_state_loss(cond.environment, batch))
         return sum(terms) if terms else None
 

@@ -30,7 +30,7 @@ import torch
 from websockets.sync.server import Server, ServerConnection, serve
 
 from abc_core import layout
-from abc_core.eval.runner import sample_chunk, to_joints
+from abc_core.eval.runner import estimate_environment, sample_chunk, to_joints
 from abc_core.robot import wire
 from abc_core.sim.tool_space import tool_space
 
@@ -137,6 +137,8 @@ class ServedPolicy:
             "cameras": list(ROLE_ALIASES), "image_size": c.image_size, "state_names": list(layout.JOINT_NAMES),
             "gripper": "0 closed, 1 open", "default_prompt": self.prompt or "", "euler_steps": self.steps,
             "max_prefix": self.max_prefix,
+            # "start": send the first reply's "environment" back with every later observation of the episode
+            "environment_at": c.environment_at if c.environment_input else None,
         }
 
     def infer(self, message: object) -> dict:
@@ -150,15 +152,37 @@ class ServedPolicy:
             pinned = None
             if prefix is not None:
                 pinned = self.norm.actions.normalize(prefix if space == "joint" else tool_space().poses(prefix))
+            environment = self._environment(message, observation)
             chunk = sample_chunk(self.policy, self.norm, observation, prompt, pinned, self.steps, self.generator,
-                                 self.device)
+                                 self.device, environment)
             # served as joint targets whatever the policy's space (tool space: inverse kinematics along the chunk)
             actions = to_joints(space, self.norm.actions.unnormalize(chunk.astype(np.float64)), observation["state"])
             infer_ms = (time.perf_counter() - t0) * 1000
         if prefix is not None:
             actions[: len(prefix)] = prefix  # exactly as sent, not through normalize/unnormalize
-        return {"actions": actions.astype(np.float32), "prefix_length": 0 if prefix is None else len(prefix),
-                "server_timing": {"infer_ms": infer_ms}}
+        reply = {"actions": actions.astype(np.float32), "prefix_length": 0 if prefix is None else len(prefix),
+                 "server_timing": {"infer_ms": infer_ms}}
+        if environment is not None:
+            reply["environment"] = environment.tolist()
+        return reply
+
+    def _environment(self, message: dict, observation: dict) -> np.ndarray | None:
+        """For a policy that holds where the objects start (environment_at start): the estimate a client sends
+        back ('environment', from the reply to its episode's first observation), else this observation's."""
+        c = self.policy.config
+        if not (c.environment_input and c.environment_at == "start"):
+            return None
+        sent = message.get("environment")
+        if sent is None:
+            return estimate_environment(self.policy, observation, self.device)
+        try:
+            sent = np.asarray(sent, dtype=np.float32)
+        except (TypeError, ValueError):
+            sent = np.zeros(0)
+        if sent.shape != (c.environment_dim,) or not np.isfinite(sent).all():
+            raise BadRequest(f"'environment': expected the {c.environment_dim} finite numbers of a previous reply's "
+                             f"'environment', got shape {sent.shape}")
+        return sent
 
 
 class PolicyServer:

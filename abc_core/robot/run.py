@@ -15,20 +15,34 @@ from abc_core.robot.recording import BackgroundRecorder
 from abc_core.robot.safety import SafetyFilter, SafetyLimits
 
 
+def holding_environment(send) -> Infer:
+    """An `Infer` from `send(message) -> reply` (a server's protocol) that sends back the reply's "environment"
+    (where a start-holding policy estimated the objects, environment_at start) with every later observation of
+    the episode; an episode's first call is the one without a prefix."""
+    held = {}
+
+    def infer(observation: dict, prefix: np.ndarray | None) -> np.ndarray:
+        message = dict(observation)
+        if prefix is None:
+            held.clear()
+        else:
+            message["action_prefix"] = prefix.astype(np.float32)
+            message["prefix_length"] = len(prefix)
+        message.update(held)
+        reply = send(message)
+        if "environment" in reply:
+            held["environment"] = reply["environment"]
+        return np.asarray(reply["actions"], np.float64)
+
+    return infer
+
+
 def remote_policy(url: str, prompt: str, api_key: str | None = None, timeout: float = 2.0) -> tuple[Infer, dict]:
     """A policy server as an `Infer`, and its metadata."""
     from abc_core.robot.client import PolicyClient
 
     client = PolicyClient(url, api_key, timeout)
-
-    def infer(observation: dict, prefix: np.ndarray | None) -> np.ndarray:
-        message = {**observation, "prompt": prompt}
-        if prefix is not None:
-            message["action_prefix"] = prefix.astype(np.float32)
-            message["prefix_length"] = len(prefix)
-        return client.infer(message)["actions"]
-
-    return infer, client.metadata
+    return holding_environment(lambda message: client.infer({**message, "prompt": prompt})), client.metadata
 
 
 def local_policy(checkpoint: Path, prompt: str, device: str = "cpu") -> tuple[Infer, dict]:
@@ -36,12 +50,7 @@ def local_policy(checkpoint: Path, prompt: str, device: str = "cpu") -> tuple[In
     from abc_core.robot.policy_server import ServedPolicy
 
     served = ServedPolicy(Path(checkpoint), prompt=prompt, device=device)
-
-    def infer(observation: dict, prefix: np.ndarray | None) -> np.ndarray:
-        message = {**observation} if prefix is None else {**observation, "action_prefix": prefix}
-        return served.infer(message)["actions"].astype(np.float64)
-
-    return infer, served.metadata()
+    return holding_environment(served.infer), served.metadata()
 
 
 @dataclass

@@ -87,7 +87,9 @@ class TrainConfig:
                                         "time counted in the budget); 0: none")
     placement_task: str | None = setting(None, "the sim task the data was recorded from, as sim-eval names it "
                                                "(bottles:bottles=1), for placement_renders")
-    placement_batch: int = setting(16, "placement renders added to each vision-stage batch")
+    placement_batch: int = setting(16, "placement renders added to each vision-stage batch; with the policy's "
+                                       "environment_at start, the whole batch (the demonstrations' later frames no "
+                                       "longer show where the objects started)")
     freeze_vision: bool | None = setting(None, "train the policy on the frozen vision encoder's features from the "
                                                "first step (adaln conditioning); none: frozen when continuing a "
                                                "policy whose encoder a vision stage froze, else trained")

@@ -278,10 +278,12 @@ def evaluate(policy: FlowPolicy, data: ChunkDataset, cfg: TrainConfig, device: t
     loader = DataLoader(torch.utils.data.Subset(data, picks.tolist()), batch_size=size)
     for batch in loader:
         batch = to_device(batch, device)
-        features = {"features": batch["vision_features"]} if "vision_features" in batch else {}
+        given = {"features": batch["vision_features"]} if "vision_features" in batch else {}
+        if "images" not in batch and not given:  # a head that reads no image: given the recorded state
+            given = {"true_environment": batch["environment_state"]}
         with autocast(cfg, device):
             losses.append(policy.loss(batch, policy.draw(len(batch["actions"]), generator)).item())
-            cond = policy.encode(batch.get("images"), batch["state"], list(batch["prompt"]), **features)
+            cond = policy.encode(batch.get("images"), batch["state"], list(batch["prompt"]), **given)
             sampled = policy.sample(cond, generator=generator).float()
         if cond.environment is not None and "environment_state" in batch:
             state_errors.append(policy.aux_state_loss(cond.environment, batch).item())
@@ -420,6 +422,20 @@ class Trainer:
     def _in_vision_stage(self) -> bool:
         return self.step < self.vision_steps
 
+    @property
+    def _head_blind(self) -> bool:
+        """Whether the head never reads the images in training: it is given the recorded environment state in
+        every sample (estimate conditioning, p_true_environment 1), so only the encoder's own loss needs frames."""
+        c = self.policy.config
+        return c.conditioning == "estimate" and c.p_true_environment == 1
+
+    @property
+    def _renders_only(self) -> bool:
+        """Whether the vision stage trains on the placement renders alone: they are first frames, and the target
+        is where the objects start (environment_at start), which a demonstration's later frames may no longer
+        show."""
+        return self.placements is not None and self.policy.config.environment_at == "start"
+
     def _environment_targets(self) -> Stats | None:
         """With aux_state_weight, the stats the training episodes' environment state is normalized with; the job's
         policy gets that state's width. Where no training episode recorded one (real robots do not), the run trains
@@ -427,7 +443,7 @@ class Trainer:
         job = self.job
         if not job.policy.aux_state_weight:
             return None
-        stats = environment_stats(job.train_episodes, job.policy.environment_target)
+        stats = environment_stats(job.train_episodes, job.policy.environment_target, job.policy.environment_at)
         if stats is None:
             if self.main:
                 log.warning("%s: none of the %d training episodes recorded an environment state: training without "
@@ -486,10 +502,14 @@ class Trainer:
         # validation reads the policy's chunks alike, unaugmented
         self.val_config = DataConfig(image_size=self.policy.config.image_size, chunk=self.policy.config.chunk,
                                      frame_memory_gb=cfg.frame_memory_gb, action_space=space,
-                                     environment_target=self.policy.config.environment_target)
+                                     environment_target=self.policy.config.environment_target,
+                                     environment_at=self.policy.config.environment_at)
         self.norm, self.environment = norm, environment
-        train_set, val_set, batches = self._data()
         self.placements = self._placements()
+        # no frame is decoded for a head that reads none while the encoder trains on renders, or no longer trains
+        encoder_on_frames = (self._in_vision_stage and not self._renders_only
+                             or not (self.vision_steps or self.freeze_vision))
+        train_set, val_set, batches = self._data(images=not self._head_blind or encoder_on_frames)
         applied["placement_renders"] = len(self.placements) if self.placements else 0
         applied["frames_in_memory_gb"] = round(sum(p.frame_bytes for p in [*train_set.datasets, val_set]
                                                    if p.keeps_frames) / 2 ** 30, 3)
@@ -517,8 +537,9 @@ class Trainer:
             for micro in range(cfg.accumulate):
                 batch = to_device(next(batches), self.device)
                 if vision_only and self.placements:
-                    batch = self.placements.vision_batch(batch, cfg.placement_batch, np.random.default_rng(
-                        [cfg.seed, self.rank, self.position]), augmentation(cfg))
+                    batch = self.placements.vision_batch(None if self._renders_only else batch, cfg.placement_batch,
+                                                         np.random.default_rng([cfg.seed, self.rank, self.position]),
+                                                         augmentation(cfg), self.device)
                 draws = self.draws(self.position)
                 sync = micro == cfg.accumulate - 1 or self.world == 1
                 with (nullcontext() if sync else self.model.no_sync()), autocast(cfg, self.device):
@@ -576,9 +597,9 @@ class Trainer:
         if not self.vision_steps and not self.freeze_vision:
             return
         policy = job.policy
-        if policy.family != "dit" or policy.conditioning != "adaln":
+        if policy.family != "dit" or policy.conditioning not in ("adaln", "estimate"):
             what = f"vision_steps {self.vision_steps}" if self.vision_steps else "a frozen vision encoder"
-            raise ValueError(f"{job.run_id}: {what} needs an ABC-DiT policy with adaln conditioning (the cached "
+            raise ValueError(f"{job.run_id}: {what} needs an ABC-DiT policy with adaln or estimate conditioning (the cached "
                              f"features are the camera summaries), not {policy.family} with {policy.conditioning}")
         if self.vision_steps and environment is None:
             if self.main:
@@ -603,11 +624,13 @@ class Trainer:
                      len(renders), cfg.placement_task, spent)
         return renders
 
-    def _data(self, features: dict[str, np.ndarray] | None = None) -> tuple[Mixture, ChunkDataset, Iterator[dict]]:
+    def _data(self, features: dict[str, np.ndarray] | None = None, images: bool = True
+              ) -> tuple[Mixture, ChunkDataset, Iterator[dict]]:
         """The training mixture, the validation set and the batch iterator from the current data position: of
-        images, or of a frozen encoder's `features` of every frame (no image decoded)."""
+        images, of a frozen encoder's `features` of every frame, or (`images` False) of states and actions alone
+        (no image decoded in either)."""
         cfg, job = self.cfg, self.job
-        config = self.val_config if features is None else replace(self.val_config, images=False)
+        config = self.val_config if features is None and images else replace(self.val_config, images=False)
         train_config = replace(config, augment=augmentation(cfg), seed=cfg.seed)
         train_set, sizes, weights = datasets(job.train_episodes, self.norm, train_config, job.mixture,
                                              self.environment, features)
@@ -630,6 +653,11 @@ class Trainer:
                 if hasattr(self.policy, name):
                     getattr(self.ema.module, name).load_state_dict(getattr(self.policy, name).state_dict())
         self._wrap()
+        if self._head_blind:
+            if self.main:
+                log.info("%s: vision stage over at step %d: encoder frozen; the head is given the recorded "
+                         "environment state and reads no frame", self.job.run_id, self.step)
+            return self._data(images=False)
         start = time.perf_counter()
         features = vision_features(self.policy, image_sets, self.device, progress=self.progress)
         if self.main:

@@ -78,18 +78,18 @@ class PlacementRenders:
     def __len__(self) -> int:
         return len(self.targets)
 
-    def vision_batch(self, batch: dict, count: int, rng: np.random.Generator, augment: AugmentConfig | None) -> dict:
-        """A vision-stage batch: `batch`'s images and environment states, and `count` renders drawn by `rng`
-        (augmented like the training images) after them. Only what the vision stage's loss reads is kept."""
+    def vision_batch(self, batch: dict | None, count: int, rng: np.random.Generator, augment: AugmentConfig | None,
+                     device: torch.device | str = "cpu") -> dict:
+        """A vision-stage batch: `batch`'s images and environment states (None: none), and `count` renders drawn by
+        `rng` (augmented like the training images) after them, on `device`. Only what the vision stage's loss
+        reads is kept."""
         picks = rng.choice(len(self), size=count, replace=count > len(self))
-        device = batch["images"].device
-        return {
-            "images": torch.cat([batch["images"], self.images(picks, rng, augment).to(device)]),
-            "environment_state": torch.cat([batch["environment_state"],
-                                            torch.from_numpy(self.targets[picks]).to(device)]),
-            "has_environment_state": torch.cat([batch["has_environment_state"],
-                                                torch.ones(count, dtype=torch.bool, device=device)]),
-        }
+        renders = {"images": self.images(picks, rng, augment).to(device),
+                   "environment_state": torch.from_numpy(self.targets[picks]).to(device),
+                   "has_environment_state": torch.ones(count, dtype=torch.bool, device=device)}
+        if batch is None:
+            return renders
+        return {k: torch.cat([batch[k], v]) for k, v in renders.items()}
 
     def images(self, picks: np.ndarray, rng: np.random.Generator | None = None,
                augment: AugmentConfig | None = None) -> torch.Tensor:
