@@ -599,8 +599,9 @@ class Trainer:
         policy = job.policy
         if policy.family != "dit" or policy.conditioning not in ("adaln", "estimate"):
             what = f"vision_steps {self.vision_steps}" if self.vision_steps else "a frozen vision encoder"
-            raise ValueError(f"{job.run_id}: {what} needs an ABC-DiT policy with adaln or estimate conditioning (the cached "
-                             f"features are the camera summaries), not {policy.family} with {policy.conditioning}")
+            raise ValueError(f"{job.run_id}: {what} needs an ABC-DiT policy with adaln or estimate conditioning "
+                             f"(the cached features are the camera summaries), not {policy.family} with "
+                             f"{policy.conditioning}")
         if self.vision_steps and environment is None:
             if self.main:
                 log.warning("%s: no environment state to train the vision stage on: training in one stage",
