@@ -3,6 +3,7 @@ VLM pass, FAST tokens, a local Hugging Face folder, and `abc train --model vla` 
 DAgger round and serving."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from typer.testing import CliRunner
 
 from abc_cli.main import app
 from abc_core.models.fast import FastTokenizer
-from abc_core.models.policy import Draws, build_policy, preset
+from abc_core.models.policy import build_policy, preset
 from abc_core.models.vla import VLMWeightsError, read_vlm_config, save_vlm_folder
 
 PROMPTS = ["put the bottle in the rack", "lift"]
@@ -101,9 +102,7 @@ def test_k_draws_share_one_vlm_pass_and_the_loss_averages_over_them(connector):
     assert calls == [2]  # one VLM pass over the 2 samples, not 2 × 4
     per_draw = []
     for j in range(4):
-        one = Draws(draws.noise[:, j:j + 1], draws.t[:, j:j + 1], draws.prefix_len[:, j:j + 1],
-                    draws.jitter[:, j:j + 1], draws.drop_proprio, draws.operator, draws.subtask,
-                    draws.true_environment)
+        one = replace(draws, **{f: getattr(draws, f)[:, j:j + 1] for f in ("noise", "t", "prefix_len", "jitter")})
         per_draw.append(policy.loss(b, one))
     assert torch.allclose(loss, torch.stack(per_draw).mean(), atol=1e-5)
     assert len(calls) == 5
