@@ -53,12 +53,21 @@ OBJECT_POSE = 7
 #: product z zᵀ (upper triangle, 6 numbers), the same for a capsule, cylinder or plate turned end over end or
 #: spun about that axis, which look alike, where their quaternions differ.
 ENVIRONMENT_TARGETS = ("pose", "position", "position_axis")
+#: when that target is taken: "step", each sample's own step; "start", its episode's first step (where the objects
+#: start), which a runner estimates once, from an episode's first observation, and holds
+ENVIRONMENT_AT = ("step", "start")
 
 
 def check_environment_target(target: str) -> None:
     """An error unless `target` is one of ENVIRONMENT_TARGETS."""
     if target not in ENVIRONMENT_TARGETS:
         raise ValueError(f"environment_target {target!r}: expected one of {', '.join(ENVIRONMENT_TARGETS)}")
+
+
+def check_environment_at(at: str) -> None:
+    """An error unless `at` is one of ENVIRONMENT_AT."""
+    if at not in ENVIRONMENT_AT:
+        raise ValueError(f"environment_at {at!r}: expected one of {', '.join(ENVIRONMENT_AT)}")
 
 
 def environment_target(state: np.ndarray, target: str) -> np.ndarray:

@@ -69,15 +69,15 @@ class DataConfig:
     action_space: str = "joint"
     #: what of the recorded environment state a sample carries (layout.ENVIRONMENT_TARGETS)
     environment_target: str = "pose"
-    #: "step": a sample carries its own step's environment state; "start": its episode's first step's
+    #: layout.ENVIRONMENT_AT: "step", a sample carries its own step's environment state; "start", its episode's
+    #: first step's
     environment_at: str = "step"
 
     def __post_init__(self):
         if self.chunk < 1 or self.image_size < 8:
             raise ValueError(f"chunk {self.chunk} and image_size {self.image_size} must be >= 1 and >= 8")
         layout.check_environment_target(self.environment_target)
-        if self.environment_at not in ("step", "start"):
-            raise ValueError(f"environment_at {self.environment_at!r}: expected step or start")
+        layout.check_environment_at(self.environment_at)
         widths(self.action_space)
 
 

@@ -140,8 +140,7 @@ class ChunkingPolicy:
     def _replan(self, observation: dict) -> None:
         pinned = list(self._queue)[: self.prefix]
         prompt = compose_prompt(self.prompt, self.operator, self.subtask)
-        c = self.policy.config
-        if c.environment_input and c.environment_at == "start" and self.environment is None:
+        if self.policy.config.holds_start and self.environment is None:
             self.environment = estimate_environment(self.policy, observation, self.device)
         chunk = sample_chunk(self.policy, self.norm, observation, prompt, np.stack(pinned) if pinned else None,
                              self.steps, self._generator, self.device, self.environment)

@@ -31,9 +31,6 @@ if TYPE_CHECKING:
 #: its AdaLN conditioning vector only; "both"; "estimate", only through the environment-state estimate read from
 #: them (environment_input), so the head acts on a few supervised numbers and cannot fit the demonstrations' pixels
 CONDITIONINGS = ("xattn", "adaln", "both", "estimate")
-#: when the environment-state target is taken: "step", each sample's own step; "start", its episode's first step
-#: (where the objects start), which a runner estimates once, from an episode's first observation, and holds
-ENVIRONMENT_AT = ("step", "start")
 BACKBONES = {"vit": ViTConfig, "resnet": ResNetConfig}
 
 
@@ -87,7 +84,7 @@ class PolicyConfig:
     #: in training, the head is given the recorded state in place of the estimate with this probability (teacher
     #: forcing: it learns to act on the objects' poses before the estimate is good, and to trust the estimate after)
     p_true_environment: float = 0.5
-    environment_at: str = "step"  #: one of ENVIRONMENT_AT
+    environment_at: str = "step"  #: one of layout.ENVIRONMENT_AT
     #: std of the Gaussian noise (normalized units) added to the recorded state where the head is given it in
     #: training, so that it learns to act on an estimate that is that far off
     environment_noise: float = 0.0
@@ -130,8 +127,7 @@ class PolicyConfig:
         if self.conditioning == "estimate" and not self.environment_input:
             raise ValueError("conditioning 'estimate' needs environment_input: the head reads the images only "
                              "through the environment-state estimate")
-        if self.environment_at not in ENVIRONMENT_AT:
-            raise ValueError(f"environment_at {self.environment_at!r}: expected one of {', '.join(ENVIRONMENT_AT)}")
+        layout.check_environment_at(self.environment_at)
         if self.environment_at == "start" and self.environment_input and self.p_true_environment != 1:
             raise ValueError(f"environment_at start with environment_input: p_true_environment "
                              f"{self.p_true_environment}, expected 1 (the head is trained on the recorded start, and "
@@ -143,6 +139,12 @@ class PolicyConfig:
         if self.vision_weights and self.vision.kind != "vit":
             raise ValueError(f"vision_weights {self.vision_weights}: pretrained weights are for a ViT backbone, "
                              f"not {self.vision.kind}")
+
+    @property
+    def holds_start(self) -> bool:
+        """Whether a runner estimates the environment state once per episode, from its first observation, and
+        gives the head that estimate from then on (environment_at start, with environment_input)."""
+        return self.environment_input and self.environment_at == "start"
 
     @property
     def image_size(self) -> int:

@@ -170,7 +170,7 @@ class ServedPolicy:
         """For a policy that holds where the objects start (environment_at start): the estimate a client sends
         back ('environment', from the reply to its episode's first observation), else this observation's."""
         c = self.policy.config
-        if not (c.environment_input and c.environment_at == "start"):
+        if not c.holds_start:
             return None
         sent = message.get("environment")
         if sent is None:
