@@ -2,8 +2,10 @@
 embeddings, flow matching with RTC."""
 
 import json
+import math
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import save_file
@@ -380,6 +382,35 @@ def test_the_keypoint_summary_says_where_each_keypoint_is():
     net.config = replace(net.config, summary="mean")
     assert torch.allclose(*summaries(), atol=1e-5)
 
+
+
+def bar(degrees: float, side: int = 33, length: float = 12.0) -> torch.Tensor:
+    """(1, 1, side, side) features: a 3-cell-wide bar through the map's centre, `degrees` from the x axis (anticlockwise
+    with rows counted upwards)."""
+    ys, xs = torch.meshgrid(torch.arange(side) - side // 2, torch.arange(side) - side // 2, indexing="ij")
+    t = np.radians(degrees)
+    along, across = xs * np.cos(t) - ys * np.sin(t), xs * np.sin(t) + ys * np.cos(t)
+    return ((along.abs() <= length / 2) & (across.abs() <= 1)).float()[None, None]
+
+
+def test_the_moments_summary_says_which_way_an_elongated_feature_lies():
+    """Bars through the same centre at four angles: the keypoint's mean position is the same for all of them, its
+    attention's spread gives each one's axis as (cos 2ψ, sin 2ψ) (rows run down the image, so ψ turns clockwise)."""
+    readout = SpatialSoftmax(channels=1, keypoints=1, width=8, moments=True)
+    with torch.no_grad():
+        readout.score.weight.fill_(30.0)
+        readout.score.bias.zero_()
+    for degrees in (0, 30, 90, 135):
+        _, where = readout(bar(degrees))
+        x, y, cos2, sin2, log_spread = where[0, 0].tolist()
+        assert abs(x) < 1e-3 and abs(y) < 1e-3
+        assert math.hypot(cos2, sin2) > 0.8  # elongated: the bar is four times longer than wide
+        turned = np.degrees(0.5 * math.atan2(sin2, cos2))
+        assert abs((turned + degrees + 90) % 180 - 90) < 3, (degrees, turned)
+    _, dot = readout(bar(0, length=2))  # 3 × 3 cells
+    assert math.hypot(*dot[0, 0, 2:4].tolist()) < 0.05  # a round blob has no axis
+    net = ResNet(ResNetConfig(image_size=32, widths=(8, 16), blocks=(1, 1), keypoints=3, width=16, summary="moments"))
+    assert net.summary_width == 15 and net(torch.rand(2, 3, 32, 32))[0].shape == (2, 15)
 
 def bright_squares(b: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """(b, 3 cameras, 3, 32, 32) uint8 images of one bright 4×4 square each, and the squares' (x, y) scaled to

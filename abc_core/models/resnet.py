@@ -17,8 +17,11 @@ from abc_core.models.layers import PixelInput
 
 READOUTS = ("spatial_softmax", "attention")
 #: what the per-image summary is: "mean", the tokens' mean; "keypoints" (spatial softmax only), every keypoint's
-#: (x, y) side by side, as robomimic and Diffusion Policy flatten theirs
-SUMMARIES = ("mean", "keypoints")
+#: (x, y) side by side, as robomimic and Diffusion Policy flatten theirs; "moments" (spatial softmax only), each
+#: keypoint's (x, y) and the shape of its attention over the map: an elongated object's orientation (a lying
+#: bottle's yaw), which a keypoint's mean position cannot say
+SUMMARIES = ("mean", "keypoints", "moments")
+MOMENTS = 5  #: per keypoint with summary "moments": x, y, and the attention's spread (see SpatialSoftmax)
 
 
 @dataclass(frozen=True)
@@ -41,9 +44,9 @@ class ResNetConfig:
             raise ValueError(f"ResNetConfig kind {self.kind!r}: expected 'resnet'")
         if self.readout not in READOUTS:
             raise ValueError(f"readout {self.readout!r}: expected one of {', '.join(READOUTS)}")
-        if self.summary not in SUMMARIES or (self.summary == "keypoints" and self.readout != "spatial_softmax"):
+        if self.summary not in SUMMARIES or (self.summary != "mean" and self.readout != "spatial_softmax"):
             raise ValueError(f"summary {self.summary!r} with readout {self.readout!r}: expected 'mean', or "
-                             f"'keypoints' with the spatial_softmax readout")
+                             f"'keypoints' or 'moments' with the spatial_softmax readout")
         if len(self.widths) != len(self.blocks) or not self.widths:
             raise ValueError(f"widths {self.widths} and blocks {self.blocks}: expected one of each per stage")
         if any(w % self.groups for w in self.widths):
@@ -82,13 +85,17 @@ class BasicBlock(nn.Module):
 class SpatialSoftmax(nn.Module):
     """K learned keypoints per image: a 1×1 conv scores each cell, a softmax (learned temperature) over the map
     gives each keypoint's expected (x, y) in [-1, 1] and the features pooled there; a token is both, projected.
-    Returns (tokens (N, K, width), the keypoints' (x, y) (N, K, 2))."""
+    With `moments`, a keypoint also says how its attention spreads: with s = var x + var y (in map cells²), the
+    bounded ((var x − var y) / s, 2 cov xy / s) and log s. An attention spread along an object gives its axis as
+    (cos 2ψ, sin 2ψ) scaled by its elongation. Returns (tokens (N, K, width), the keypoints' (x, y) and, with
+    `moments`, the three spread terms (N, K, 2 or MOMENTS))."""
 
-    def __init__(self, channels: int, keypoints: int, width: int):
+    def __init__(self, channels: int, keypoints: int, width: int, moments: bool = False):
         super().__init__()
+        self.moments = moments
         self.score = nn.Conv2d(channels, keypoints, 1)
         self.log_temperature = nn.Parameter(torch.zeros(()))
-        self.proj = nn.Linear(channels + 2, width)
+        self.proj = nn.Linear(channels + (MOMENTS if moments else 2), width)
         self.keypoint = nn.Parameter(torch.randn(keypoints, width) * 0.02)
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -98,6 +105,14 @@ class SpatialSoftmax(nn.Module):
         xs = torch.linspace(-1, 1, w, device=features.device, dtype=features.dtype)
         grid = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), -1).reshape(h * w, 2)
         where = attn @ grid  # (N, K, 2)
+        if self.moments:
+            cells = grid * (torch.tensor([w, h], device=grid.device, dtype=grid.dtype) - 1) / 2
+            gx, gy = cells.unbind(-1)
+            second = attn @ torch.stack([gx * gx, gy * gy, gx * gy], -1)  # (N, K, 3): E[x²], E[y²], E[xy]
+            mx, my = (attn @ cells).unbind(-1)
+            vxx, vyy, vxy = second[..., 0] - mx * mx, second[..., 1] - my * my, second[..., 2] - mx * my
+            spread = (vxx + vyy).clamp_min(0) + 0.1  # a keypoint on one cell has no axis: 0.1 keeps it finite
+            where = torch.cat([where, torch.stack([(vxx - vyy) / spread, 2 * vxy / spread, spread.log()], -1)], -1)
         what = attn @ features.flatten(2).transpose(1, 2)  # (N, K, C)
         return self.proj(torch.cat([where, what], -1)) + self.keypoint, where
 
@@ -116,8 +131,9 @@ class MapTokens(nn.Module):
 
 class ResNet(nn.Module):
     """Images (N, 3, S, S) in [0, 1] -> (summary (N, summary_width), tokens (N, T, width)). The summary is the
-    normalized tokens' mean, or the keypoints' (x, y) in [-1, 1] (the config's `summary`): a mean of keypoint
-    tokens is a linear function of the keypoints' mean position, so it cannot say where any one keypoint is."""
+    normalized tokens' mean, or the keypoints' (x, y) in [-1, 1], with their spreads for "moments" (the config's
+    `summary`): a mean of keypoint tokens is a linear function of the keypoints' mean position, so it cannot say
+    where any one keypoint is."""
 
     def __init__(self, config: ResNetConfig):
         super().__init__()
@@ -130,7 +146,8 @@ class ResNet(nn.Module):
                        for j in range(n)]
             cin = cout
         self.stages = nn.Sequential(*stages)
-        self.readout = (SpatialSoftmax(cin, c.keypoints, c.width) if c.readout == "spatial_softmax"
+        self.readout = (SpatialSoftmax(cin, c.keypoints, c.width, c.summary == "moments")
+                        if c.readout == "spatial_softmax"
                         else MapTokens(cin, c.map_size ** 2, c.width))
         self.norm = nn.LayerNorm(c.width)
         self.pixels = PixelInput(c.image_size, c.mean, c.std)
@@ -144,7 +161,8 @@ class ResNet(nn.Module):
 
     @property
     def summary_width(self) -> int:
-        return 2 * self.config.keypoints if self.config.summary == "keypoints" else self.config.width
+        per_keypoint = {"keypoints": 2, "moments": MOMENTS}.get(self.config.summary)
+        return per_keypoint * self.config.keypoints if per_keypoint else self.config.width
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.pixels(images)
@@ -152,4 +170,4 @@ class ResNet(nn.Module):
             features = self.stages(self.stem(x))
         tokens, where = self.readout(features.float())
         tokens = self.norm(tokens)
-        return (where.flatten(1) if self.config.summary == "keypoints" else tokens.mean(1)), tokens
+        return (tokens.mean(1) if self.config.summary == "mean" else where.flatten(1)), tokens
