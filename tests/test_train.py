@@ -349,6 +349,19 @@ def test_a_vision_stage_trains_the_encoder_alone_then_the_policy_on_its_frozen_f
         assert changed_from(ema, after, "head.")
         assert changed_from(ema, after, "vision.") is (freeze is False)
 
+    # and it keeps the parent's environment-state normalization, which the parent's readout estimates in, though
+    # its own episodes' states would give other stats
+    from abc_core.data.dataset import environment_stats
+
+    subset = with_state[0][:2]
+    own = environment_stats(subset, policy.environment_target, policy.environment_at)
+    parent_stats = saved.meta["environment_stats"]
+    assert not np.allclose(own.mean, parent_stats["mean"])
+    train(replace(staged, run_id="round", run_dir=str(tmp_path / "round"), init_from=str(saved.folder),
+                  train_episodes=subset, train=replace(staged.train, steps=1, vision_steps=0)), progress=False)
+    kept = load_checkpoint(tmp_path / "round" / "checkpoints" / "step_0000001").meta["environment_stats"]
+    assert kept == parent_stats
+
 
 def test_placement_renders_join_the_vision_stage_with_their_poses_as_targets(tmp_path):
     """First frames of the sim task at placements no demonstration or trial uses, their bottles' positions the

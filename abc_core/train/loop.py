@@ -422,6 +422,19 @@ class Trainer:
     def _in_vision_stage(self) -> bool:
         return self.step < self.vision_steps
 
+    def _parent_environment_stats(self) -> Stats | None:
+        """The environment-state normalization of the checkpoint this run starts from, where it kept one. A finetune
+        or DAgger round keeps it, as it keeps the parent's action normalization: the parent's readout estimates
+        in those units, and its head reads them, so stats recomputed over the round's episodes (other starts)
+        would shift every estimate the head is given (by 4 cm in y, measured on a DAgger round of bottles)."""
+        config = Path(self.job.init_from) / "config.json" if self.job.init_from else None
+        kept = json.loads(config.read_text()).get("environment_stats") if config and config.is_file() else None
+        if kept is None:
+            return None
+        if self.main:
+            log.info("%s: keeping the environment-state normalization of %s", self.job.run_id, self.job.init_from)
+        return Stats.from_json(kept)
+
     @property
     def _head_blind(self) -> bool:
         """Whether the head never reads the images in training: it is given the recorded environment state in
@@ -443,7 +456,8 @@ class Trainer:
         job = self.job
         if not job.policy.aux_state_weight:
             return None
-        stats = environment_stats(job.train_episodes, job.policy.environment_target, job.policy.environment_at)
+        stats = self._parent_environment_stats() or environment_stats(
+            job.train_episodes, job.policy.environment_target, job.policy.environment_at)
         if stats is None:
             if self.main:
                 log.warning("%s: none of the %d training episodes recorded an environment state: training without "
@@ -735,7 +749,8 @@ class Trainer:
                    "rng": states, "cpu_s": self.cpu_s}
         meta = {"run_id": job.run_id, "step": self.step, "parent": job.parent, "metrics": metrics,
                 "ema_decay": self.cfg.ema_decay, "vision_frozen": self.policy.vision_frozen,
-                "mixture": job.mixture, "kind": job.kind, "labels": self.labels}
+                "mixture": job.mixture, "kind": job.kind, "labels": self.labels,
+                **({"environment_stats": self.environment.to_json()} if self.environment is not None else {})}
         save_checkpoint(folder, self.policy, meta, Path(job.norm_stats), trainer,
                         vocabulary_from=Path(job.init_from) if job.init_from else None,
                         ema=self.ema.module if self.ema is not None else None)
