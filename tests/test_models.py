@@ -383,7 +383,6 @@ def test_the_keypoint_summary_says_where_each_keypoint_is():
     assert torch.allclose(*summaries(), atol=1e-5)
 
 
-
 def bar(degrees: float, side: int = 33, length: float = 12.0) -> torch.Tensor:
     """(1, 1, side, side) features: a 3-cell-wide bar through the map's centre, `degrees` from the x axis (anticlockwise
     with rows counted upwards)."""
@@ -411,6 +410,7 @@ def test_the_moments_summary_says_which_way_an_elongated_feature_lies():
     assert math.hypot(*dot[0, 0, 2:4].tolist()) < 0.05  # a round blob has no axis
     net = ResNet(ResNetConfig(image_size=32, widths=(8, 16), blocks=(1, 1), keypoints=3, width=16, summary="moments"))
     assert net.summary_width == 15 and net(torch.rand(2, 3, 32, 32))[0].shape == (2, 15)
+
 
 def bright_squares(b: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """(b, 3 cameras, 3, 32, 32) uint8 images of one bright 4×4 square each, and the squares' (x, y) scaled to

@@ -106,10 +106,10 @@ class SpatialSoftmax(nn.Module):
         grid = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), -1).reshape(h * w, 2)
         where = attn @ grid  # (N, K, 2)
         if self.moments:
-            cells = grid * (torch.tensor([w, h], device=grid.device, dtype=grid.dtype) - 1) / 2
-            gx, gy = cells.unbind(-1)
+            cell = (torch.tensor([w, h], device=grid.device, dtype=grid.dtype) - 1) / 2  # [-1, 1] -> map cells
+            gx, gy = (grid * cell).unbind(-1)
             second = attn @ torch.stack([gx * gx, gy * gy, gx * gy], -1)  # (N, K, 3): E[x²], E[y²], E[xy]
-            mx, my = (attn @ cells).unbind(-1)
+            mx, my = (where * cell).unbind(-1)
             vxx, vyy, vxy = second[..., 0] - mx * mx, second[..., 1] - my * my, second[..., 2] - mx * my
             spread = (vxx + vyy).clamp_min(0) + 0.1  # a keypoint on one cell has no axis: 0.1 keeps it finite
             where = torch.cat([where, torch.stack([(vxx - vyy) / spread, 2 * vxy / spread, spread.log()], -1)], -1)
