@@ -28,8 +28,8 @@ deployments:
     work_pool: {name: abc}
   - name: default
     entrypoint: flows/pretrain.py:pretrain
-    description: pretrain ABC-DiT on catalog episodes (SQL selection or mixture); reruns resume
-    parameters: {preset: tiny, train: {steps: 2000, batch_size: 32}}
+    description: pretrain ABC-DiT on catalog episodes (SQL selection or mixture), the tiny recipe for an hour of CPU time; reruns resume
+    parameters: {preset: tiny, train: {steps: 100000, cpu_budget_s: 3600}}
     work_pool: {name: abc}
   - name: vla
     entrypoint: flows/pretrain.py:pretrain

@@ -348,8 +348,9 @@ def serve(port: int = typer.Option(4200, "--port", help="the Prefect server's po
 
 
 @app.command()
-def demo(episodes: int = typer.Option(24, "--episodes", help="expert demonstrations of bottles (one bottle)"),
-         pretrain_steps: int = typer.Option(600, "--pretrain-steps"),
+def demo(episodes: int = typer.Option(40, "--episodes", help="expert demonstrations of bottles (one bottle)"),
+         pretrain_minutes: float = typer.Option(8.0, "--pretrain-minutes", help="pretraining's CPU-time budget"),
+         pretrain_steps: int = typer.Option(10_000, "--pretrain-steps", help="pretraining's steps at most"),
          finetune_steps: int = typer.Option(100, "--finetune-steps"),
          dagger_episodes: int = typer.Option(2, "--dagger-episodes", help="rollouts in the DAgger round"),
          dagger_steps: int = typer.Option(60, "--dagger-steps", help="training steps of the DAgger round"),
@@ -362,8 +363,8 @@ def demo(episodes: int = typer.Option(24, "--episodes", help="expert demonstrati
     from flows.demo import demo as flow
 
     ws = Workspace.from_env().create()
-    result = flow(episodes, pretrain_steps, finetune_steps, dagger_episodes, dagger_steps, trials, seconds,
-                  real_trials, workers)
+    result = flow(episodes, pretrain_minutes, pretrain_steps, finetune_steps, dagger_episodes, dagger_steps, trials,
+                  seconds, real_trials, workers)
     status()
     from catalog import Catalog
 

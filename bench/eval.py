@@ -23,10 +23,9 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from abc_core import layout
 from abc_core.data.norm import NormStats, Stats
 from abc_core.eval.sim import checkpoint_policy, run_trial
-from abc_core.models.policy import ABCPolicy, preset
+from abc_core.models.policy import ABCPolicy, preset, without_environment
 from abc_core.train.checkpoint import save_checkpoint
 from bench.machine import machine_load
 
@@ -34,10 +33,13 @@ from bench.machine import machine_load
 def untrained_checkpoint(root: Path, name: str = "tiny") -> Path:
     """A checkpoint of the `name` preset as initialised, with unit norm stats (what speed depends on, not skill)."""
     torch.manual_seed(0)
-    policy = ABCPolicy(preset(name, aux_state_weight=0.0))  # untrained: no environment state to regress
-    unit = Stats(np.zeros(layout.DIM), np.ones(layout.DIM), np.zeros(layout.DIM), np.ones(layout.DIM))
+    policy = ABCPolicy(without_environment(preset(name)))  # untrained: no environment state to regress
+
+    def unit(width: int) -> Stats:
+        return Stats(np.zeros(width), np.ones(width), np.zeros(width), np.ones(width))
+
     norm = root / "norm_stats.json"
-    norm.write_text(json.dumps(NormStats(unit, unit).to_json()))
+    norm.write_text(json.dumps(NormStats(unit(policy.config.state_dim), unit(policy.config.action_dim)).to_json()))
     return save_checkpoint(root / name, policy, {"run_id": "bench", "step": 0}, norm, None)
 
 

@@ -219,7 +219,7 @@ def main() -> None:
         ablation = None
         if args.privileged:  # on the second core, while the image policy trains on the first
             norm = compute_norm_stats((CacheEpisode(e.cache_uri).states_actions() for e in train),
-                                      space=args.policy.get("action_space", "joint"))
+                                      space=privileged.privileged_policy(args.bottles, args.policy).config.action_space)
             workers = pool(1)
             ablation = workers.submit(privileged.train, train, norm, TASK, options, budget_s, (1.0,),
                                       home / "privileged", overrides=args.policy)

@@ -5,6 +5,7 @@ policy is vision (this succeeds) or control (this fails too)."""
 
 from __future__ import annotations
 
+import json
 import re
 import time
 from dataclasses import dataclass, replace
@@ -69,9 +70,11 @@ class Blindfold(nn.Module):
 
 
 def privileged_policy(bottles: int, overrides: dict | None = None) -> ABCPolicy:
-    """The tiny preset (with `overrides`, fields of its PolicyConfig) on blank images and the bottles' poses."""
-    # no images: no environment state to regress from them
-    base = preset("tiny", **{**(overrides or {}), "aux_state_weight": 0.0})
+    """The tiny preset (with `overrides`, fields of its PolicyConfig) on blank images and the bottles' poses, which
+    its head reads in the state (where the image policy's reads its estimate of them)."""
+    # no images: no environment state to regress from them, nor an estimate of it to read
+    base = preset("tiny", **{**(overrides or {}), "aux_state_weight": 0.0, "environment_input": False,
+                             "conditioning": "adaln"})
     config = replace(base, state_dim=base.state_dim + POSE_DIM * bottles,
                      vision=ViTConfig(image_size=BLANK, patch=BLANK, width=64, depth=1, heads=1))
     return ABCPolicy(config, vision=Blindfold(64))
@@ -105,7 +108,13 @@ def train(episodes: list[EpisodeRef], norm: NormStats, task: str, options: dict,
           overrides: dict | None = None) -> list[dict]:
     """Train until `budget_s` of CPU time (one thread), saving the moving average at each fraction of the budget;
     `overrides` are fields of the policy's config, and `norm` is in its action space. Returns [{"path", "cpu_s",
-    "step", "loss"}]."""
+    "step", "loss"}], as `out/saved.json` keeps them: a rerun with the same settings and episodes returns those."""
+    record = out / "saved.json"
+    settings = {"episodes": [e.episode_id for e in episodes], "task": task, "options": options, "budget_s": budget_s,
+                "fractions": list(fractions), "batch_size": batch_size, "lr": lr, "seed": seed,
+                "overrides": overrides or {}}
+    if record.is_file() and json.loads(record.read_text())["settings"] == settings:
+        return json.loads(record.read_text())["saved"]
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     poses = {e.episode_id: start_pose(task, episode_seed(e.episode_id), options) for e in episodes}
@@ -146,6 +155,9 @@ def train(episodes: list[EpisodeRef], norm: NormStats, task: str, options: dict,
             torch.save({"weights": ema.module.state_dict(), "norm": full.to_json(), "bottles": bottles,
                         "overrides": overrides or {}}, path)
             saved.append({"path": str(path), "cpu_s": used, "step": step, "loss": loss.item()})
+    temp = record.with_suffix(".tmp")
+    temp.write_text(json.dumps({"settings": settings, "saved": saved}))
+    temp.replace(record)
     return saved
 
 

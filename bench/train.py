@@ -35,7 +35,15 @@ from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef, make_loa
 from abc_core.data.norm import compute_norm_stats
 from abc_core.formats import recorder, synthetic
 from abc_core.formats.source import source_uri
-from abc_core.models.policy import HEAD_PRESETS, ABCPolicy, PolicyConfig, build_policy, count_parameters, preset
+from abc_core.models.policy import (
+    HEAD_PRESETS,
+    ABCPolicy,
+    PolicyConfig,
+    build_policy,
+    count_parameters,
+    preset,
+    without_environment,
+)
 from abc_core.models.vit import VIT_PRESETS
 from abc_core.models.vla import parameter_split
 from abc_core.train.loop import cpu_has_amx_bf16
@@ -48,8 +56,9 @@ BUSY = "import torch\ntorch.set_num_threads(2)\na = torch.randn(512, 512)\nwhile
 
 def tiny() -> PolicyConfig:
     """The tiny preset as it trains on this benchmark's synthetic episodes, which record no environment state (the
-    training loop then drops the auxiliary state target, as here)."""
-    return preset("tiny", aux_state_weight=0.0)
+    training loop then drops the auxiliary state target, as here), in joint space like the other policies timed
+    here on the same norm stats."""
+    return without_environment(preset("tiny", action_space="joint"))
 
 
 def sized(name: str) -> PolicyConfig:

@@ -23,16 +23,21 @@ DATASET = "sim-bottles1"
 
 
 @flow(name="demo")
-def demo(episodes: int = 24, pretrain_steps: int = 600, finetune_steps: int = 100, dagger_episodes: int = 2,
-         dagger_steps: int = 60, trials: int = 4, seconds: float = 20.0, real_trials: int = 5,
-         workers: int = 2) -> dict:
-    """`seconds`: the sim-time cap of an evaluation trial (the expert needs 3.5 to 8 s)."""
+def demo(episodes: int = 40, pretrain_minutes: float = 8.0, pretrain_steps: int = 10_000, finetune_steps: int = 100,
+         dagger_episodes: int = 2, dagger_steps: int = 60, trials: int = 4, seconds: float = 20.0,
+         real_trials: int = 5, workers: int = 2) -> dict:
+    """`pretrain_minutes`: the CPU time pretraining stops at (the tiny recipe, with a shorter vision stage: 750
+    steps on 2000 placement renders), unless it reaches `pretrain_steps` first; `seconds`: the sim-time cap of an
+    evaluation trial (the expert needs 3.5 to 8 s)."""
     ws = Workspace.from_env().create()
     raw = ws.data_dir / "sim-demos"
     demonstrations(TASK, episodes, str(raw), workers=workers)
     prepare_data([str(raw)], "recorder", DATASET, category="pick-and-place", val_fraction=0.15, workers=workers)
+    stage = min(750, pretrain_steps // 4)
     base = pretrain(datasets=[DATASET], run_name="demo-pretrain", train=TrainConfig(
-        steps=pretrain_steps, batch_size=16, lr=3e-4, warmup_steps=50, checkpoint_every=pretrain_steps))["last"]
+        steps=pretrain_steps, cpu_budget_s=60 * pretrain_minutes, vision_steps=stage, placement_task=TASK,
+        placement_renders=min(2000, 32 * stage), eval_every=500, checkpoint_every=None,
+        threads=1))["last"]  # one thread: its CPU budget is its wall time, beside whatever else the machine runs
     evaluation = {"trials": trials, "max_seconds": seconds, "workers": workers}  # on the held-out seeds
     sim_eval([base], [TASK], **evaluation)
     queue = real_eval_queue([base], [TASK], trials=real_trials)

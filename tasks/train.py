@@ -13,7 +13,7 @@ import logging
 import os
 import subprocess
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from prefect import get_run_logger, task
@@ -23,6 +23,7 @@ from prefect.cache_policies import NONE
 from abc_core.data.dataset import EpisodeRef
 from abc_core.data.norm import compute_norm_stats
 from abc_core.models.policy import PolicyConfig
+from abc_core.sim.demos import recorded_task
 from abc_core.train import TrainConfig, TrainJob, train
 from abc_core.train.checkpoint import read_policy_config
 from abc_core.video.cache import CacheEpisode
@@ -130,6 +131,19 @@ def publish_run(run_id: str, run_dir: str) -> list[dict]:
     return table
 
 
+def recorded_sim_task(catalog: Catalog, rows: list[dict]) -> str | None:
+    """The sim task every one of these episodes was recorded in, where they all are simulator demonstrations in
+    our recorder format on this disk and agree (what a vision stage's placement renders are made of); else None."""
+    sources = catalog.rows("SELECT DISTINCT source_uri, source_format FROM episodes JOIN (SELECT "
+                           "unnest(?::VARCHAR[]) AS dataset, unnest(?::VARCHAR[]) AS episode_id) USING (dataset, "
+                           "episode_id)", [[r["dataset"] for r in rows], [r["episode_id"] for r in rows]])
+    if not sources or any(s["source_format"] != "recorder" or not s["source_uri"].startswith("file://")
+                          for s in sources):
+        return None
+    found = {recorded_task(Path(s["source_uri"].removeprefix("file://"))) for s in sources}
+    return found.pop() if len(found) == 1 else None
+
+
 def run_training(kind: str, run_id: str, policy: PolicyConfig, config: TrainConfig, data: dict, *,
                  mixture: dict[str, float] | None, selection: dict, parent: Parent | None = None,
                  nproc: int = 1) -> dict:
@@ -137,7 +151,14 @@ def run_training(kind: str, run_id: str, policy: PolicyConfig, config: TrainConf
     from scratch or continuing `parent`."""
     ws = Workspace.from_env().create()
     run_dir = str(ws.run_dir(run_id))
-    Catalog(ws.catalog_path).record_run_episodes(run_id, data)  # what it selected, kept whatever is edited later
+    catalog = Catalog(ws.catalog_path)
+    catalog.record_run_episodes(run_id, data)  # what it selected, kept whatever is edited later
+    if kind == "pretrain" and config.placement_task is None and config.placement_renders != 0:
+        task_spec = recorded_sim_task(catalog, data["train"])
+        if task_spec:
+            get_run_logger().info("%s: the demonstrations were recorded in %s, which the vision stage's placement "
+                                  "renders are made of", run_id, task_spec)
+            config = replace(config, placement_task=task_spec)
     norm_stats = run_norm_stats(run_dir, data["train"], parent.path if parent else None, policy.action_space)
     job = TrainJob(run_id=run_id, run_dir=run_dir, policy=policy, train=config,
                    train_episodes=[EpisodeRef(**r) for r in data["train"]],

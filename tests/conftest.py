@@ -112,19 +112,21 @@ def demos_through_prepare_data(workspace, out, task: str, options: dict | None =
 
 
 def tiny_checkpoint(root: Path, mean, std) -> Path:
-    """An untrained tiny checkpoint at `root/tiny` whose zero-initialised gates are perturbed (its actions depend on
-    its inputs), with `mean` and `std` (14 each) as both the state's and the actions' statistics."""
+    """An untrained tiny checkpoint at `root/tiny` in joint space, at ABC's chunk, whose zero-initialised gates are
+    perturbed (its actions depend on its inputs), with `mean` and `std` (14 each) as both the state's and the
+    actions' statistics."""
     import json
 
     import numpy as np
     import torch
 
+    from abc_core import layout
     from abc_core.data.norm import NormStats, Stats
-    from abc_core.models.policy import ABCPolicy, preset
+    from abc_core.models.policy import ABCPolicy, preset, without_environment
     from abc_core.train.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
-    policy = ABCPolicy(preset("tiny", aux_state_weight=0.0))
+    policy = ABCPolicy(without_environment(preset("tiny", action_space="joint", chunk=layout.CHUNK)))  # ABC's
     with torch.no_grad():
         for param in policy.parameters():
             param.add_(torch.randn_like(param) * 0.05)

@@ -10,7 +10,9 @@ from bench import train as bench_train
 
 def test_each_benchmark_builds_its_policies(tmp_path):
     assert ABCPolicy(bench_train.tiny()).config.conditioning == "adaln"  # the tiny recipe, less the state target
-    assert privileged.privileged_policy(1).config.state_dim == 14 + privileged.POSE_DIM
+    assert privileged.privileged_policy(1).config.state_dim == 34 + privileged.POSE_DIM  # tool space, and the pose
+    recipe = {"conditioning": "estimate", "environment_input": True, "environment_at": "start"}  # the image policy's
+    assert privileged.privileged_policy(1, recipe).config.conditioning == "adaln"  # reads the pose in its state
     assert load_checkpoint(bench_eval.untrained_checkpoint(tmp_path)).policy.config.preset == "tiny"
     assert vla_connectors.VLA_CONNECTORS == ("adaln", "xattn", "xattn-fast")
     flops = bench_train.vla_flops(1)  # vla-4b on the meta device

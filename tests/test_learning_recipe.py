@@ -68,7 +68,9 @@ def test_the_vision_lr_scale_follows_where_the_encoder_starts():
     def vision_lr(config):
         return next(g["lr"] for g in param_groups(policy, config) if g["name"] == "vision")
 
-    assert vision_lr(TrainConfig(lr=1e-3)) == 1e-3  # random weights: everything to learn
+    assert vision_lr(TrainConfig(lr=1e-3)) == 1e-3 * 0.3  # random weights, the tiny recipe's vision stage
+    policy.config = replace(policy.config, preset="S")
+    assert vision_lr(TrainConfig(lr=1e-3)) == 1e-3  # random weights at the paper's sizes: everything to learn
     policy.config = replace(policy.config, vision_weights="dinov3.safetensors")
     assert vision_lr(TrainConfig(lr=1e-3)) == 1e-3 * 0.1  # pretrained: ABC's 0.1
     assert vision_lr(TrainConfig(lr=1e-3, vision_lr_scale=0.5)) == 1e-3 * 0.5  # as set

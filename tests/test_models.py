@@ -39,7 +39,7 @@ def test_presets_match_the_papers_sizes(name):
 def test_a_preset_takes_fields_of_its_backbone_as_a_dict_and_keeps_its_own_for_none():
     config = preset("tiny", vision={"mean": (0.5, 0.5, 0.5)}, conditioning="xattn")
     assert config.vision == replace(preset("tiny").vision, mean=(0.5, 0.5, 0.5)) and config.conditioning == "xattn"
-    assert preset("tiny", conditioning=None).conditioning == "adaln"  # a CLI option or flow argument left unset
+    assert preset("tiny", conditioning=None).conditioning == "estimate"  # a CLI option or flow argument left unset
     assert preset("S", conditioning=None).conditioning == "xattn"
 
 

@@ -36,13 +36,17 @@ def test_pretrain_selects_by_sql_trains_and_resumes(workspace, tmp_path):
     again = pretrain(datasets=["demo"], where="operator_id = 'op-0'", train=tiny)
     assert again["run_id"] == summary["run_id"] and again["step"] == 2
     assert catalog.rows("SELECT count(*) AS n FROM checkpoints")[0]["n"] == 1  # resumed at the end: nothing new
-    assert catalog.checkpoint(summary["last"])["conditioning"] == "adaln"  # the tiny preset's
+    # the tiny preset's estimate head reads the camera summaries (adaln) where the data records no environment state
+    assert catalog.checkpoint(summary["last"])["conditioning"] == "adaln"
     xattn = pretrain(datasets=["demo"], train=tiny, policy={"conditioning": "xattn"})  # a field the flow also takes
     assert catalog.checkpoint(xattn["last"])["conditioning"] == "xattn" and xattn["run_id"] != summary["run_id"]
-    tool = pretrain(datasets=["demo"], train=tiny, policy={"action_space": "tool"})  # tool-point actions
-    stats = json.loads((workspace.runs_dir / tool["run_id"] / "norm_stats.json").read_text())["norm_stats"]
-    assert (len(stats["state"]["mean"]), len(stats["actions"]["mean"])) == (34, 20)  # the run's own, in its space
-    assert read_policy_config(Path(catalog.checkpoint(tool["last"])["path"])).action_space == "tool"
+    for run_id, space, widths in ((summary["run_id"], "tool", (34, 20)),  # the tiny preset's tool-point actions
+                                  (pretrain(datasets=["demo"], train=tiny, policy={"action_space": "joint"})["run_id"],
+                                   "joint", (14, 14))):
+        stats = json.loads((workspace.runs_dir / run_id / "norm_stats.json").read_text())["norm_stats"]
+        assert (len(stats["state"]["mean"]), len(stats["actions"]["mean"])) == widths  # the run's own, in its space
+        last = catalog.rows("SELECT path FROM checkpoints WHERE run_id = ? ORDER BY step DESC", [run_id])[0]
+        assert read_policy_config(Path(last["path"])).action_space == space
     selected = catalog.run_episodes(summary["run_id"])
     catalog.drop_episodes(catalog.episode_keys("operator_id = 'op-0'"), "edited after the run", "op-0")
     same = pretrain(data_of=summary["run_id"], train=tiny, run_name="same-data")  # what it drew, before the edit

@@ -41,13 +41,27 @@ def test_settings_left_at_none_come_from_the_model_presets_recipe():
 
     paper, tiny = TrainConfig().for_preset("xL"), TrainConfig().for_preset("tiny")
     assert (paper.lr, paper.warmup_steps, paper.schedule, paper.freeze_text) == (1e-4, 1000, "constant", False)  # ABC's
-    assert (tiny.lr, tiny.warmup_steps, tiny.schedule, tiny.freeze_text) == (3e-4, 100, "cosine", True)
-    assert TrainConfig(lr=1e-3).for_preset("tiny").lr == 1e-3  # what a run sets stays
+    assert (tiny.lr, tiny.warmup_steps, tiny.schedule, tiny.freeze_text) == (1e-3, 100, "cosine", True)
+    assert (tiny.batch_size, paper.batch_size) == (64, 32)
+    assert TrainConfig(lr=3e-4).for_preset("tiny").lr == 3e-4  # what a run sets stays
     assert FinetuneConfig().for_preset("tiny").lr == 1e-5
     assert (tiny.start_weight, paper.start_weight, DaggerConfig().for_preset("tiny").start_weight) == (1.0, 0.0, 0.0)
+    # the tiny recipe's vision stage: 1500 steps, at most a quarter of a run's; renders where the sim task is known
+    long = TrainConfig(steps=10 ** 7, placement_task="bottles:bottles=1").for_preset("tiny")
+    assert (long.vision_steps, long.placement_renders, long.placement_batch) == (1500, 5000, 32)
+    assert (tiny.vision_steps, tiny.placement_renders) == (500, 0)  # 2000 steps, no task to render
+    assert TrainConfig(steps=3, placement_task="bottles").for_preset("tiny").vision_steps == 0
+    short = TrainConfig(steps=8, placement_task="bottles").for_preset("tiny")
+    assert (short.vision_steps, short.placement_renders) == (2, 64)  # no more renders than its 2 batches of 32 draw
+    assert (paper.vision_steps, paper.placement_renders) == (0, 0)
+    for continued in (FinetuneConfig(), DaggerConfig()):  # a continuation keeps its parent's encoder
+        assert (continued.for_preset("tiny").vision_steps, continued.for_preset("tiny").placement_renders) == (0, 0)
     small, large = preset("tiny"), preset("xL")  # the model's side of the recipe (README: learning)
-    assert (small.conditioning, small.vision.summary, small.aux_state_weight) == ("adaln", "keypoints", 1.0)
+    assert (small.conditioning, small.environment_input, small.environment_at, small.environment_target,
+            small.action_space, small.chunk) == ("estimate", True, "start", "position_axis", "tool", 16)
+    assert (small.vision.summary, small.vision.widths, small.aux_state_weight) == ("moments", (16, 32), 1.0)
     assert (large.conditioning, large.aux_state_weight, large.time_alpha) == ("xattn", 0.0, 1.0)
+    assert (large.action_space, large.chunk, large.environment_input) == ("joint", 30, False)
     ref = EpisodeRef("cache/episode_0", "d", "0", 10, "task", "op")
     job = TrainJob("run", "runs/run", preset("S"), TrainConfig(steps=3), [ref], [], "norm_stats.json")
     assert (job.train.lr, job.train.steps) == (1e-4, 3)  # a job's settings are concrete, as its job.json records

@@ -126,6 +126,14 @@ def test_sim_demos_go_through_prepare_data(workspace, tmp_path, prefect_harness)
     for row in catalog.select_episodes(datasets=["sim-bottles"]):
         world = CacheEpisode(row["cache_uri"]).environment_state()
         assert world.shape == (row["num_steps"], 7)
+    # what a pretraining run's vision stage renders placements of: the sim task its demonstrations say they ran
+    from abc_core.formats import synthetic
+    from tasks.train import recorded_sim_task
+
+    assert recorded_sim_task(catalog, catalog.select_episodes(datasets=["sim-bottles"])) == "bottles:bottles=1"
+    synthetic.write_dataset(tmp_path / "other", episodes=1, seconds=0.5, size=(64, 48))
+    prepare_data([str(tmp_path / "other")], "recorder", "other")
+    assert recorded_sim_task(catalog, catalog.select_episodes()) is None  # not every episode was recorded in sim
 
 
 def test_rollout_video_shows_three_views_with_the_score(tmp_path):

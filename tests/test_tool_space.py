@@ -74,9 +74,11 @@ def test_a_tool_space_dataset_gives_the_tool_pose_of_the_cached_joints(cache, sp
 
 
 def test_the_action_space_sets_the_policys_widths():
-    tool = preset("tiny", action_space="tool")
+    tool = preset("tiny")  # the tiny recipe's
     assert (tool.state_dim, tool.action_dim) == (STATE_DIM, DIM)
-    assert (preset("tiny").state_dim, preset("tiny").action_dim) == (layout.DIM, layout.DIM)
+    joint = preset("tiny", action_space="joint")
+    assert (joint.state_dim, joint.action_dim) == (layout.DIM, layout.DIM)
+    assert (preset("S").state_dim, preset("S").action_dim) == (layout.DIM, layout.DIM)  # ABC's
     with pytest.raises(ValueError, match="action space tool: actions are 20 wide"):
         replace(MICRO, action_space="tool")
     with pytest.raises(ValueError, match="action space 'cartesian'"):

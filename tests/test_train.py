@@ -278,6 +278,12 @@ def test_aux_state_weight_trains_on_the_environment_state_the_data_recorded(tmp_
     train(replace(job(tmp_path, cache, name="other", steps=2), policy=policy), progress=False)
     without = load_checkpoint(tmp_path / "other" / "checkpoints" / "step_0000002", weights="trained")
     assert without.policy.config.aux_state_weight == 0 and not hasattr(without.policy, "aux_state")
+    # the tiny recipe's head, which reads the images only through that estimate, reads their summaries instead
+    recipe = replace(policy, conditioning="estimate", environment_input=True, p_true_environment=1.0,
+                     environment_at="start")
+    train(replace(job(tmp_path, cache, name="blind", steps=2), policy=recipe), progress=False)
+    config = load_checkpoint(tmp_path / "blind" / "checkpoints" / "step_0000002").policy.config
+    assert (config.conditioning, config.environment_input, config.aux_state_weight) == ("adaln", False, 0)
 
 
 def test_the_environment_target_decides_what_the_readout_regresses(tmp_path):

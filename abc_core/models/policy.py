@@ -78,8 +78,8 @@ class PolicyConfig:
     environment_target: str = "pose"
     environment_dim: int = 0  #: width of that target; 0: the training loop sets it from the data
     #: the head is also conditioned on that estimate of the environment state (needs aux_state_weight), so vision
-    #: reaches the actions through a few supervised numbers (where the objects are); an ablation, measured worse
-    #: than without on the tiny recipe (README: learning)
+    #: reaches the actions through a few supervised numbers (where the objects are); the tiny recipe's, with
+    #: estimate conditioning and the starting poses (README: learning)
     environment_input: bool = False
     #: in training, the head is given the recorded state in place of the estimate with this probability (teacher
     #: forcing: it learns to act on the objects' poses before the estimate is good, and to trust the estimate after)
@@ -185,8 +185,12 @@ VISION_PRESETS = {
 }
 DEFAULT_BACKBONE = {"tiny": "resnet"}  #: presets not named here default to the paper's ViT
 #: the tiny preset's own choices for training from scratch on a CPU (README: learning); the paper's sizes keep ABC's.
-#: The environment-state target applies where the data records one (simulation); elsewhere the run goes without
-TINY_RECIPE = {"time_alpha": 3.0, "conditioning": "adaln", "aux_state_weight": 1.0}
+#: The head acts in tool space on the objects' starting poses, which the vision encoder reads from the first frame
+#: (estimate conditioning); where the data records no environment state (real robots), the run trains without that
+#: target and the head reads the camera summaries instead (adaln)
+TINY_RECIPE = {"time_alpha": 3.0, "conditioning": "estimate", "aux_state_weight": 1.0, "environment_input": True,
+               "p_true_environment": 1.0, "environment_at": "start", "environment_target": "position_axis",
+               "environment_noise": 0.1, "chunk": 16, "action_space": "tool"}
 
 
 #: ABC-VLA's presets (abc_core.models.vla.VLA_PRESETS): a narrow VLM for tests and CPUs, and the paper's 4B
@@ -215,9 +219,17 @@ def preset(name: str, backbone: str | None = None, **overrides) -> PolicyConfig:
         vision = replace(vision, **overrides.pop("vision"))
     recipe = TINY_RECIPE if name == "tiny" else {}
     overrides = {k: v for k, v in overrides.items() if v is not None}
-    state_dim, action_dim = widths(overrides.get("action_space", "joint"))
+    state_dim, action_dim = widths(overrides.get("action_space", recipe.get("action_space", "joint")))
     overrides = {"state_dim": state_dim, "action_dim": action_dim, **overrides}
-    return replace(PolicyConfig(preset=name, vision=vision, head=HEAD_PRESETS[name], **recipe), **overrides)
+    return PolicyConfig(**{"preset": name, "vision": vision, "head": HEAD_PRESETS[name], **recipe, **overrides})
+
+
+def without_environment(config: PolicyConfig) -> PolicyConfig:
+    """`config` as it trains on data that records no environment state (a real robot's): no target to regress, no
+    estimate of it for the head, which reads the camera summaries instead where it would have read only that
+    estimate (estimate conditioning becomes adaln)."""
+    conditioning = "adaln" if config.conditioning == "estimate" else config.conditioning
+    return replace(config, aux_state_weight=0.0, environment_input=False, conditioning=conditioning)
 
 
 def vision_encoder(config: ViTConfig | ResNetConfig) -> nn.Module:

@@ -61,7 +61,9 @@ class ResNetConfig:
 
 
 RESNET_PRESETS = {
-    "tiny": ResNetConfig(summary="keypoints"),
+    #: two stages (a 24 × 24 map at 96 px) and the moments summary: where the bottle is and which way it lies, at
+    #: 0.2 CPU-s a vision-stage step (README: learning)
+    "tiny": ResNetConfig(widths=(16, 32), blocks=(1, 1), summary="moments"),
     "18": ResNetConfig(image_size=224, stem_stride=4, widths=(64, 128, 256, 512), blocks=(2, 2, 2, 2), width=512),
 }
 

@@ -4,6 +4,7 @@ so the data pipeline ingests them like any teleoperated data. Generation runs ac
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -82,6 +83,17 @@ def record_demo(spec: DemoSpec, out: Path) -> tuple[Path, StepInfo]:
     finally:
         env.close()
     return folder, info
+
+
+def recorded_task(folder: Path) -> str | None:
+    """The sim task a demonstration `record_demo` wrote says it ran, as sim-eval names it ("bottles:bottles=1");
+    None for an episode recorded anywhere else."""
+    meta = json.loads((Path(folder) / "episode.json").read_text())
+    sim = (meta.get("extra") or {}).get("sim")
+    if sim is None:
+        return None
+    options = ",".join(f"{k}={v}" for k, v in sorted(sim.get("task_options", {}).items()))
+    return f"{meta['task']}:{options}" if options else meta["task"]
 
 
 def _record(spec: DemoSpec, out: Path) -> tuple[str, bool]:

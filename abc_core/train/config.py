@@ -9,14 +9,22 @@ SCHEDULES = ("constant", "cosine", "linear")
 
 #: what a setting left at none becomes, by model preset: the tiny preset's recipe for a CPU (README: learning),
 #: ABC's for the paper's sizes, and ABC-VLA's (its presets, vla-*): ABC's with the gradient's values also clipped
+#: The tiny recipe starts with a vision stage (1500 steps, at most a quarter of a run's), on renders of the sim task
+#: the demonstrations were recorded in where they say which (placement_task)
 PRESET_RECIPES = {
-    "tiny": {"lr": 3e-4, "warmup_steps": 100, "schedule": "cosine", "freeze_text": True, "augment_geometry": False,
-             "start_weight": 1.0, "grad_clip_value": 0.0},
+    "tiny": {"lr": 1e-3, "warmup_steps": 100, "schedule": "cosine", "freeze_text": True, "augment_geometry": False,
+             "start_weight": 1.0, "grad_clip_value": 0.0, "batch_size": 64, "vision_steps": 1500,
+             "placement_renders": 5000, "placement_batch": 32},
     "paper": {"lr": 1e-4, "warmup_steps": 1000, "schedule": "constant", "freeze_text": False,
-              "augment_geometry": True, "start_weight": 0.0, "grad_clip_value": 0.0},
+              "augment_geometry": True, "start_weight": 0.0, "grad_clip_value": 0.0, "batch_size": 32,
+              "vision_steps": 0, "placement_renders": 0, "placement_batch": 16},
     "vla": {"lr": 1e-4, "warmup_steps": 1000, "schedule": "constant", "freeze_text": False,
-            "augment_geometry": True, "start_weight": 0.0, "grad_clip_value": 100.0},
+            "augment_geometry": True, "start_weight": 0.0, "grad_clip_value": 100.0, "batch_size": 32,
+            "vision_steps": 0, "placement_renders": 0, "placement_batch": 16},
 }
+#: vision_lr_scale left at none, for an encoder that starts from random weights, by recipe: 1.0 (it has everything
+#: to learn); the tiny recipe's vision stage 0.3 of its LR 1e-3 (README: learning)
+RANDOM_VISION_LR_SCALE = {"tiny": 0.3, "paper": 1.0, "vla": 1.0}
 
 
 def recipe_of(preset: str) -> str:
@@ -42,14 +50,16 @@ class TrainConfig:
     steps: int = setting(2000, "optimizer steps")
     cpu_budget_s: float | None = setting(None, "stop sooner once training used this much CPU time (all threads, "
                                                "counted across resumes)")
-    batch_size: int = setting(32, "samples per optimizer step, over all ranks and accumulation micro-batches")
+    batch_size: int | None = setting(None, "samples per optimizer step, over all ranks and accumulation "
+                                           "micro-batches" + by_preset("batch_size"))
     lr: float | None = setting(None, "peak learning rate" + by_preset("lr"))
     warmup_steps: int | None = setting(None, "linear warmup steps" + by_preset("warmup_steps"))
     schedule: str | None = setting(None, "the LR after warmup: constant (ABC's), or a cosine or linear decay to 0 at "
                                          "the end of the steps or of the CPU budget, whichever comes first"
                                    + by_preset("schedule"))
     vision_lr_scale: float | None = setting(None, "the vision encoder's learning rate as a multiple of lr; none: 0.1 "
-                                                  "from pretrained weights, 1.0 from random ones")
+                                                  "from pretrained weights, from random ones 1.0 (the tiny "
+                                                  "recipe's 0.3)")
     freeze_text: bool | None = setting(None, "keep the prompt encoder's weights as they start (random, or CLIP's); "
                                              "its embeddings are then computed once per distinct prompt"
                                        + by_preset("freeze_text"))
@@ -76,20 +86,25 @@ class TrainConfig:
                                           "the frames of every sample")
     threads: int | None = setting(None, "torch threads per rank; none: the rank's share of the cores, less one "
                                         "per loader worker (each decodes on a core of its own)")
-    vision_steps: int = setting(0, "a vision stage first: this many steps train the vision encoder alone, to "
-                                   "regress the recorded environment state (needs aux_state_weight and adaln "
-                                   "conditioning); then it is frozen, its features are computed once per frame and "
-                                   "the rest of the run trains the policy on them, without decoding an image; 0: "
-                                   "one stage, all trained together")
-    placement_renders: int = setting(0, "with a vision stage: this many first frames of placement_task rendered at "
-                                        "placements no demonstration or trial uses, with the objects' poses as "
-                                        "targets, are mixed into its batches (rendered before the stage, their CPU "
-                                        "time counted in the budget); 0: none")
+    vision_steps: int | None = setting(None, "a vision stage first: this many steps train the vision encoder alone, "
+                                             "to regress the recorded environment state (needs aux_state_weight and "
+                                             "adaln or estimate conditioning); then it is frozen, its features are "
+                                             "computed once per frame and the rest of the run trains the policy on "
+                                             "them, without decoding an image; 0: one stage, all trained together"
+                                       + by_preset("vision_steps") + ", at most a quarter of the steps")
+    placement_renders: int | None = setting(None, "with a vision stage: this many first frames of placement_task "
+                                                  "rendered at placements no demonstration or trial uses, with the "
+                                                  "objects' poses as targets, are mixed into its batches (rendered "
+                                                  "before the stage, their CPU time counted in the budget); 0: none"
+                                            + by_preset("placement_renders") + ", where there is a placement_task, "
+                                                                               "and at most the stage's draws")
     placement_task: str | None = setting(None, "the sim task the data was recorded from, as sim-eval names it "
-                                               "(bottles:bottles=1), for placement_renders")
-    placement_batch: int = setting(16, "placement renders added to each vision-stage batch; with the policy's "
-                                       "environment_at start, the whole batch (the demonstrations' later frames no "
-                                       "longer show where the objects started)")
+                                               "(bottles:bottles=1), for placement_renders; none: the one a "
+                                               "pretraining run's demonstrations say they were recorded in, if any")
+    placement_batch: int | None = setting(None, "placement renders added to each vision-stage batch; with the "
+                                                "policy's environment_at start, the whole batch (the demonstrations' "
+                                                "later frames no longer show where the objects started)"
+                                          + by_preset("placement_batch"))
     freeze_vision: bool | None = setting(None, "train the policy on the frozen vision encoder's features from the "
                                                "first step (adaln conditioning); none: frozen when continuing a "
                                                "policy whose encoder a vision stage froze, else trained")
@@ -128,12 +143,12 @@ class TrainConfig:
         if self.keyframe_weight < 0 or (self.start_weight or 0) < 0:
             raise ValueError(f"keyframe_weight {self.keyframe_weight}, start_weight {self.start_weight}: expected "
                              ">= 0")
-        if self.vision_steps < 0:
+        if (self.vision_steps or 0) < 0:
             raise ValueError(f"vision_steps {self.vision_steps}: expected >= 0")
         if self.vision_steps and self.freeze_vision:
             raise ValueError(f"vision_steps {self.vision_steps} with freeze_vision: a vision stage trains the encoder "
                              "that freeze_vision keeps frozen")
-        if self.placement_renders < 0 or self.placement_batch < 1:
+        if (self.placement_renders or 0) < 0 or (self.placement_batch or 1) < 1:
             raise ValueError(f"placement_renders {self.placement_renders}, placement_batch {self.placement_batch}: "
                              "expected >= 0 and >= 1")
         if self.placement_renders and not (self.vision_steps and self.placement_task):
@@ -146,10 +161,19 @@ class TrainConfig:
             raise ValueError(f"threads {self.threads}: expected >= 1")
         object.__setattr__(self, "betas", tuple(self.betas))  # JSON and Prefect hand it over as a list
 
-    def for_preset(self, preset: str) -> TrainConfig:
-        """This config with what it leaves at none taken from the model preset's recipe."""
-        recipe = PRESET_RECIPES[recipe_of(preset)]
-        return replace(self, **{k: v for k, v in recipe.items() if getattr(self, k) is None})
+    def for_preset(self, preset: str, vision_stage: bool = True) -> TrainConfig:
+        """This config with what it leaves at none taken from the model preset's recipe. The recipe's vision stage
+        takes at most a quarter of the steps, where the policy can have one (`vision_stage`: an ABC-DiT head that
+        reads the camera summaries, with an environment-state loss); its placement renders need a placement_task,
+        and are no more than the stage's batches draw."""
+        filled = {k: v for k, v in PRESET_RECIPES[recipe_of(preset)].items() if getattr(self, k) is None}
+        if "vision_steps" in filled:
+            filled["vision_steps"] = min(filled["vision_steps"], self.steps // 4) if vision_stage else 0
+        stage = filled.get("vision_steps", self.vision_steps)
+        if "placement_renders" in filled:  # where there is a task to render, no more than the stage's batches draw
+            draws = stage * filled.get("placement_batch", self.placement_batch) if self.placement_task else 0
+            filled["placement_renders"] = min(filled["placement_renders"], draws)
+        return replace(self, **filled)
 
 
 def recipe(name: str, base: type[TrainConfig] = TrainConfig, **defaults) -> type[TrainConfig]:
@@ -166,9 +190,9 @@ def recipe(name: str, base: type[TrainConfig] = TrainConfig, **defaults) -> type
     return cls
 
 
-#: the released finetune: the pretraining recipe at LR 1e-5
-FinetuneConfig = recipe("FinetuneConfig", steps=1000, lr=1e-5)
-#: a DAgger round: a short continuation on the round's mixture, one checkpoint, kept; its draws follow the mixture
-#: alone (no extra weight on the first steps of each window)
+#: the released finetune: the pretraining recipe at LR 1e-5, on the parent's vision encoder (no vision stage)
+FinetuneConfig = recipe("FinetuneConfig", steps=1000, lr=1e-5, vision_steps=0, placement_renders=0)
+#: a DAgger round: a short continuation on the round's mixture (no vision stage), one checkpoint, kept; its draws
+#: follow the mixture alone (no extra weight on the first steps of each window)
 DaggerConfig = recipe("DaggerConfig", steps=200, batch_size=8, lr=1e-5, warmup_steps=10, eval_every=None,
-                      checkpoint_every=None, keep_best=1, start_weight=0.0)
+                      checkpoint_every=None, keep_best=1, start_weight=0.0, vision_steps=0, placement_renders=0)

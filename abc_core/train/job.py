@@ -28,7 +28,9 @@ class TrainJob:
     selection: dict = field(default_factory=dict)  #: how the episodes were chosen (SQL, datasets), for the record
 
     def __post_init__(self):
-        self.train = self.train.for_preset(self.policy.preset)  # the settings left to the preset, made concrete
+        p = self.policy  # the settings left to the preset, made concrete; its vision stage where the policy has one
+        stage = p.family == "dit" and p.conditioning in ("adaln", "estimate") and p.aux_state_weight > 0
+        self.train = self.train.for_preset(p.preset, vision_stage=stage)
 
     def to_json(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}

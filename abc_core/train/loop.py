@@ -37,12 +37,12 @@ from abc_core.data.labels import label_vocabulary
 from abc_core.data.mixture import MixtureSampler, normalize_weights
 from abc_core.data.norm import STD_FLOOR, NormStats, Stats
 from abc_core.models.fast import FastTokenizer
-from abc_core.models.policy import FlowPolicy, build_policy
+from abc_core.models.policy import FlowPolicy, build_policy, without_environment
 from abc_core.models.resnet import ResNet
 from abc_core.plots import pyplot, save_png
 from abc_core.sim.tool_space import dimension_names
 from abc_core.train.checkpoint import EMA_WEIGHTS, latest, load_checkpoint, save_checkpoint, step_dir
-from abc_core.train.config import TrainConfig
+from abc_core.train.config import RANDOM_VISION_LR_SCALE, TrainConfig, recipe_of
 from abc_core.train.job import TrainJob
 from abc_core.train.placements import PlacementRenders
 from abc_core.workspace import remove_stale_temps
@@ -179,11 +179,12 @@ def precision_applied(cfg: TrainConfig, device: torch.device, policy: FlowPolicy
 
 
 def vision_lr_scale(cfg: TrainConfig, policy: FlowPolicy) -> float:
-    """The vision encoder's LR multiple: as set, else 0.1 for pretrained weights (ABC's value for DINOv3) and
-    1.0 for an encoder that starts from random weights, which has everything to learn."""
+    """The vision encoder's LR multiple: as set, else 0.1 for pretrained weights (ABC's value for DINOv3) and, for
+    an encoder that starts from random weights, which has everything to learn, its recipe's (RANDOM_VISION_LR_SCALE:
+    1.0, the tiny recipe's vision stage 0.3)."""
     if cfg.vision_lr_scale is not None:
         return cfg.vision_lr_scale
-    return 0.1 if policy.config.vision_weights else 1.0
+    return 0.1 if policy.config.vision_weights else RANDOM_VISION_LR_SCALE[recipe_of(policy.config.preset)]
 
 
 def param_groups(policy: FlowPolicy, cfg: TrainConfig) -> list[dict]:
@@ -452,17 +453,19 @@ class Trainer:
     def _environment_targets(self) -> Stats | None:
         """With aux_state_weight, the stats the training episodes' environment state is normalized with; the job's
         policy gets that state's width. Where no training episode recorded one (real robots do not), the run trains
-        without that target, and says so in its log and its config."""
+        without that target, and says so in its log and its config; a head that would read the images only through
+        that estimate (estimate conditioning) reads their summaries instead (adaln)."""
         job = self.job
         if not job.policy.aux_state_weight:
             return None
         stats = self._parent_environment_stats() or environment_stats(
             job.train_episodes, job.policy.environment_target, job.policy.environment_at)
         if stats is None:
+            self.job = replace(job, policy=without_environment(job.policy))
             if self.main:
                 log.warning("%s: none of the %d training episodes recorded an environment state: training without "
-                            "the environment-state target (aux_state_weight 0)", job.run_id, len(job.train_episodes))
-            self.job = replace(job, policy=replace(job.policy, aux_state_weight=0.0, environment_input=False))
+                            "the environment-state target (aux_state_weight 0, %s conditioning)", job.run_id,
+                            len(job.train_episodes), self.job.policy.conditioning)
             return None
         dim = len(stats.mean)
         if job.policy.environment_dim not in (0, dim):
