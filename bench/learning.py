@@ -227,7 +227,7 @@ def main() -> None:
                        backbone=args.backbone, policy=args.policy, train=TrainConfig(**{
                            "steps": 10 ** 7, "cpu_budget_s": budget_s, "eval_every": 250, "checkpoint_every": 250,
                            "keep_best": 10 ** 4, "threads": 1 if args.privileged else None,
-                           "placement_task": spec if args.train.get("placement_renders") else None, **args.train}))
+                           "placement_task": spec, **args.train}))
         saved = ablation.result() if ablation else []
         if ablation:
             workers.shutdown()
