@@ -349,7 +349,7 @@ def serve(port: int = typer.Option(4200, "--port", help="the Prefect server's po
 
 @app.command()
 def demo(episodes: int = typer.Option(40, "--episodes", help="expert demonstrations of bottles (one bottle)"),
-         pretrain_minutes: float = typer.Option(8.0, "--pretrain-minutes", help="pretraining's CPU-time budget"),
+         pretrain_minutes: float = typer.Option(12.0, "--pretrain-minutes", help="pretraining's CPU-time budget"),
          pretrain_steps: int = typer.Option(10_000, "--pretrain-steps", help="pretraining's steps at most"),
          finetune_steps: int = typer.Option(100, "--finetune-steps"),
          dagger_episodes: int = typer.Option(2, "--dagger-episodes", help="rollouts in the DAgger round"),
