@@ -113,8 +113,9 @@ def train(episodes: list[EpisodeRef], norm: NormStats, task: str, options: dict,
     settings = {"episodes": [e.episode_id for e in episodes], "task": task, "options": options, "budget_s": budget_s,
                 "fractions": list(fractions), "batch_size": batch_size, "lr": lr, "seed": seed,
                 "overrides": overrides or {}}
-    if record.is_file() and json.loads(record.read_text())["settings"] == settings:
-        return json.loads(record.read_text())["saved"]
+    kept = json.loads(record.read_text()) if record.is_file() else {}
+    if kept.get("settings") == settings:
+        return kept["saved"]
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     poses = {e.episode_id: start_pose(task, episode_seed(e.episode_id), options) for e in episodes}
