@@ -267,6 +267,32 @@ def _gone(pid: int, within: float) -> bool:
     return False
 
 
+def _ends(process: subprocess.Popen, within: float, log: Path) -> None:
+    """The process exits within `within` seconds; else its threads' stacks (faulthandler, on SIGABRT) and the end
+    of its log are the failure's message."""
+    try:
+        process.wait(timeout=within)
+    except subprocess.TimeoutExpired:
+        process.send_signal(signal.SIGABRT)
+        time.sleep(3)
+        os.killpg(process.pid, signal.SIGKILL)
+        pytest.fail(f"still running {within} s on: {log.read_text(errors='replace')[-6000:]}")
+
+
+def test_the_temporary_server_outlives_the_thread_that_started_it(tmp_path):
+    """Prefect starts its temporary server from whichever thread first needs the API; a parent-death signal goes
+    with the thread that forked the child. Started from a thread that then ends, the server is still up."""
+    script = ("import threading, time, httpx, flows\n"
+              "from prefect.server.api.server import SubprocessASGIServer\n"
+              "server = SubprocessASGIServer()\n"
+              "starter = threading.Thread(target=server.start)\n"
+              "starter.start(); starter.join(); time.sleep(2)\n"
+              "print('health', httpx.get(server.api_url + '/health').status_code, flush=True)\n")
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"} | {"PREFECT_HOME": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=240)
+    assert "health 200" in out.stdout, out.stderr[-3000:]
+
+
 @pytest.mark.usefixtures("prefect_harness")
 def test_a_signal_ends_training_within_seconds_and_takes_the_temporary_server_with_it(workspace, tmp_path):
     """SIGTERM to `abc train`'s process group (what Ctrl-C, systemd or `kill -- -PGID` send): the run reports
@@ -277,7 +303,7 @@ def test_a_signal_ends_training_within_seconds_and_takes_the_temporary_server_wi
     synthetic.write_dataset(tmp_path / "raw", episodes=2, seconds=1.0, size=(64, 48), seed=8)
     prepare_data([str(tmp_path / "raw")], "recorder", "raw", val_fraction=0.0)
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env.update(ABC_HOME=str(workspace.root), PREFECT_HOME=str(tmp_path / "prefect"))
+    env.update(ABC_HOME=str(workspace.root), PREFECT_HOME=str(tmp_path / "prefect"), PYTHONFAULTHANDLER="1")
     command = [str(Path(sys.executable).parent / "abc"), "train", "-d", "raw", "--steps", "100000", "--threads", "1",
                "--eval-every", "100000", "--checkpoint-every", "100000"]
 
@@ -296,7 +322,7 @@ def test_a_signal_ends_training_within_seconds_and_takes_the_temporary_server_wi
     process, server = start()
     sent = time.monotonic()
     os.killpg(process.pid, signal.SIGTERM)
-    process.wait(timeout=120)
+    _ends(process, 120, tmp_path / "train.log")
     assert time.monotonic() - sent < 20 and _gone(server, 10)
     states = sqlite3.connect(tmp_path / "prefect" / "prefect.db").execute(
         "SELECT state_type FROM flow_run WHERE name IS NOT NULL").fetchall()
