@@ -22,6 +22,7 @@ from prefect.cache_policies import NONE
 
 from abc_core.data.dataset import EpisodeRef
 from abc_core.data.norm import compute_norm_stats
+from abc_core.formats.source import source_path
 from abc_core.models.policy import PolicyConfig
 from abc_core.sim.demos import recorded_task
 from abc_core.train import TrainConfig, TrainJob, train
@@ -140,7 +141,8 @@ def recorded_sim_task(catalog: Catalog, rows: list[dict]) -> str | None:
     if not sources or any(s["source_format"] != "recorder" or not s["source_uri"].startswith("file://")
                           for s in sources):
         return None
-    found = {recorded_task(Path(s["source_uri"].removeprefix("file://"))) for s in sources}
+    folders = [source_path(s["source_uri"])[0] for s in sources]
+    found = {recorded_task(f) if (f / "episode.json").is_file() else None for f in folders}  # None: moved since
     return found.pop() if len(found) == 1 else None
 
 

@@ -107,7 +107,7 @@ def test_a_recorded_demo_has_frames_states_actions_and_phases_in_step(tmp_path):
 def test_sim_demos_go_through_prepare_data(workspace, tmp_path, prefect_harness):
     from flows.prepare_data import prepare_data
 
-    out = tmp_path / "sim"
+    out = tmp_path / "sim demos"  # a space, which the source URI quotes
     folders = generate("bottles", 2, out, operators=2, workers=2, progress=False, image_size=48,
                        task_options={"bottles": 1})
     assert all((f / "episode.json").is_file() for f in folders)
@@ -131,6 +131,8 @@ def test_sim_demos_go_through_prepare_data(workspace, tmp_path, prefect_harness)
     from tasks.train import recorded_sim_task
 
     assert recorded_sim_task(catalog, catalog.select_episodes(datasets=["sim-bottles"])) == "bottles:bottles=1"
+    folders[0].rename(tmp_path / "moved")  # a source moved since it was ingested says nothing
+    assert recorded_sim_task(catalog, catalog.select_episodes(datasets=["sim-bottles"])) is None
     synthetic.write_dataset(tmp_path / "other", episodes=1, seconds=0.5, size=(64, 48))
     prepare_data([str(tmp_path / "other")], "recorder", "other")
     assert recorded_sim_task(catalog, catalog.select_episodes()) is None  # not every episode was recorded in sim
