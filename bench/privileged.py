@@ -19,7 +19,7 @@ from abc_core import layout
 from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef, make_loader
 from abc_core.data.norm import NormStats, Stats
 from abc_core.eval.runner import ChunkingPolicy
-from abc_core.models.policy import ABCPolicy, preset
+from abc_core.models.policy import ABCPolicy, preset, without_environment
 from abc_core.models.vit import ViTConfig
 from abc_core.sim.env import SimEnv, make_env
 from abc_core.train.loop import ema_average
@@ -72,9 +72,7 @@ class Blindfold(nn.Module):
 def privileged_policy(bottles: int, overrides: dict | None = None) -> ABCPolicy:
     """The tiny preset (with `overrides`, fields of its PolicyConfig) on blank images and the bottles' poses, which
     its head reads in the state (where the image policy's reads its estimate of them)."""
-    # no images: no environment state to regress from them, nor an estimate of it to read
-    base = preset("tiny", **{**(overrides or {}), "aux_state_weight": 0.0, "environment_input": False,
-                             "conditioning": "adaln"})
+    base = without_environment(preset("tiny", **(overrides or {})))  # no images: nothing to estimate the poses from
     config = replace(base, state_dim=base.state_dim + POSE_DIM * bottles,
                      vision=ViTConfig(image_size=BLANK, patch=BLANK, width=64, depth=1, heads=1))
     return ABCPolicy(config, vision=Blindfold(64))
