@@ -48,6 +48,23 @@ def trial_cap(catalog, checkpoint: str, spec: str, trials: int, asked: float | N
     return caps.pop() if len(caps) == 1 else SECONDS
 
 
+def moved_at_interventions(catalog, dataset: str) -> np.ndarray:
+    """For each intervention segment of a round's `dataset`: how far (cm, in the table's plane) the first object
+    had moved from where it started when the expert took over. A head that holds where the objects start is
+    given that start for the whole segment, while the expert acts on where the object is now."""
+    from abc_core.data.idle import runs
+    from abc_core.formats.source import source_path
+    from abc_core.video.cache import CacheEpisode
+
+    sources = catalog.episode_sources(dataset)
+    moved = []
+    for row in catalog.select_episodes(datasets=[dataset]):
+        flags = np.load(source_path(sources[row["episode_id"]])[0] / "interventions.npy").astype(bool)
+        world = CacheEpisode(row["cache_uri"]).environment_state()
+        moved += [100 * float(np.linalg.norm(world[a, :2] - world[0, :2])) for a, _ in runs(flags, True)]
+    return np.array(moved)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--home", type=Path, required=True, help="a bench.learning workspace")
@@ -98,6 +115,11 @@ def main() -> None:
                   f"{change.high:+.0%}, paired over seeds]: {verdict}")
     console.print(f"intervention ratio {row['intervention_ratio']:.0%} of {row['steps']} rollout steps; round "
                   "wall time by stage: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in row["timings"].items()))
+    moved = moved_at_interventions(catalog, row["dataset"])
+    if len(moved):
+        console.print(f"where the expert took over, the bottle had moved from its start by {np.median(moved):.1f} cm "
+                      f"(median; over 1 cm in {(moved > 1).sum()} of {len(moved)} segments, the largest "
+                      f"{moved.max():.1f} cm)")
     console.print(f"machine load (1/5/15 min) at start {load_start}, at end {machine_load()}")
 
 
