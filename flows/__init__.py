@@ -8,34 +8,46 @@ used to leave an orphan.
 
 A parent-death signal goes when the *thread* that forked the child ends, not the process: Prefect starts the server
 from whichever thread first needs the API (a worker thread among them), and a server forked there dies with it, the
-run then retrying a dead API for minutes. So the server is forked from a thread of our own that lives as long as the
-process."""
+run then retrying a dead API for minutes. So the server is forked from a daemon thread of our own, which lasts
+until the process ends, and it sets the signal itself, in a small Python step before it becomes the server: code
+run between fork and exec (`preexec_fn`) can deadlock in a process with threads, and did."""
 
 from __future__ import annotations
 
-import ctypes
-import functools
 import os
-import signal
+import queue
 import subprocess
-from concurrent.futures import ThreadPoolExecutor
+import sys
+import threading
+from concurrent.futures import Future
 
 from prefect.server.api import server as _server
 
-PR_SET_PDEATHSIG = 1
-_PARENTS: dict[int, ThreadPoolExecutor] = {}  # by process (a forked child has none of its parent's threads)
+#: run as `python -c _BECOME PARENT_PID COMMAND...`: a SIGTERM when the forking thread ends (or has already ended),
+#: then the command in this very process, which keeps the signal (Linux clears it on fork, not on exec)
+_BECOME = ("import ctypes, os, signal, sys\n"
+           "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG\n"
+           "if os.getppid() != int(sys.argv[1]):\n"
+           "    sys.exit(1)\n"
+           "os.execv(sys.argv[2], sys.argv[2:])\n")
+_FORKS: dict[int, queue.SimpleQueue] = {}  # by process: a forked child has none of its parent's threads
 
 
-def _parent() -> ThreadPoolExecutor:
-    """This process's server parent: one thread, never shut down, so it lasts until the process ends."""
-    return _PARENTS.setdefault(os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="prefect-server-parent"))
+def _forker() -> queue.SimpleQueue:
+    """This process's forking thread's queue of (Popen arguments, Future); the thread starts on first use."""
+    if os.getpid() not in _FORKS:
+        requests = _FORKS[os.getpid()] = queue.SimpleQueue()
 
+        def serve() -> None:
+            while True:
+                (args, kwargs), done = requests.get()
+                try:
+                    done.set_result(subprocess.Popen(*args, **kwargs))
+                except BaseException as error:  # handed to the caller, whose call it was
+                    done.set_exception(error)
 
-def _die_with_parent(parent: int) -> None:
-    """In the server's process, before it runs: SIGTERM when the parent goes (or has already gone)."""
-    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    if os.getppid() != parent:
-        os._exit(1)
+        threading.Thread(target=serve, name="prefect-server-parent", daemon=True).start()
+    return _FORKS[os.getpid()]
 
 
 class _ServerSubprocess:
@@ -46,9 +58,11 @@ class _ServerSubprocess:
         return getattr(subprocess, name)
 
     @staticmethod
-    def Popen(*args, **kwargs) -> subprocess.Popen:  # noqa: N802 - subprocess's name
-        return _parent().submit(subprocess.Popen, *args, start_new_session=True,
-                              preexec_fn=functools.partial(_die_with_parent, os.getpid()), **kwargs).result()
+    def Popen(args, **kwargs) -> subprocess.Popen:  # noqa: N802 - subprocess's name
+        command = [sys.executable, "-c", _BECOME, str(os.getpid()), *args]
+        done: Future = Future()
+        _forker().put((((command,), {**kwargs, "start_new_session": True}), done))
+        return done.result()
 
 
 _server.subprocess = _ServerSubprocess()
