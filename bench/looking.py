@@ -12,14 +12,12 @@ from __future__ import annotations
 
 import argparse
 
-import cv2
 import numpy as np
 import torch
 from rich.console import Console
 from rich.table import Table
 
-from abc_core import layout
-from abc_core.eval.runner import policy_state, to_joints
+from abc_core.eval.runner import observed_images, policy_state, to_joints
 from abc_core.eval.sim import ExpertPolicy
 from abc_core.models.policy import compose_prompt
 from abc_core.sim import EVAL_SEED
@@ -48,10 +46,7 @@ def expert_arm(seed: int, steps: int = 60) -> str:
 @torch.no_grad()
 def first_chunk_arms(loaded, views: dict[str, np.ndarray], state: np.ndarray, prompt: str, draws: int) -> str:
     policy, norm = loaded.policy, loaded.norm
-    size = policy.config.image_size
-    images = np.stack([cv2.resize(views[r], (size, size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
-                       for r in layout.CAMERA_ROLES])
-    images = torch.from_numpy(images[None]).repeat(draws, 1, 1, 1, 1)
+    images = observed_images(policy, {"images": views}).repeat(draws, 1, 1, 1, 1)
     space = policy.config.action_space
     normalized = norm.state.normalize(policy_state(space, state)).astype(np.float32)
     cond = policy.encode(images, torch.from_numpy(normalized)[None].repeat(draws, 1), [compose_prompt(prompt)] * draws)
