@@ -46,9 +46,9 @@ def test_settings_left_at_none_come_from_the_model_presets_recipe():
     assert TrainConfig(lr=3e-4).for_preset("tiny").lr == 3e-4  # what a run sets stays
     assert FinetuneConfig().for_preset("tiny").lr == 1e-5
     assert (tiny.start_weight, paper.start_weight, DaggerConfig().for_preset("tiny").start_weight) == (1.0, 0.0, 0.0)
-    # the tiny recipe's vision stage: 1500 steps, at most a quarter of a run's; renders where the sim task is known
+    # the tiny recipe's vision stage: 3000 steps, at most a quarter of a run's; renders where the sim task is known
     long = TrainConfig(steps=10 ** 7, placement_task="bottles:bottles=1").for_preset("tiny")
-    assert (long.vision_steps, long.placement_renders, long.placement_batch) == (1500, 5000, 32)
+    assert (long.vision_steps, long.placement_renders, long.placement_batch) == (3000, 10000, 32)
     assert (tiny.vision_steps, tiny.placement_renders) == (500, 0)  # 2000 steps, no task to render
     assert TrainConfig(steps=3, placement_task="bottles").for_preset("tiny").vision_steps == 0
     short = TrainConfig(steps=8, placement_task="bottles").for_preset("tiny")

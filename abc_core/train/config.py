@@ -9,12 +9,12 @@ SCHEDULES = ("constant", "cosine", "linear")
 
 #: what a setting left at none becomes, by model preset: the tiny preset's recipe for a CPU (README: learning),
 #: ABC's for the paper's sizes, and ABC-VLA's (its presets, vla-*): ABC's with the gradient's values also clipped
-#: The tiny recipe starts with a vision stage (1500 steps, at most a quarter of a run's), on renders of the sim task
+#: The tiny recipe starts with a vision stage (3000 steps, at most a quarter of a run's), on renders of the sim task
 #: the demonstrations were recorded in where they say which (placement_task)
 PRESET_RECIPES = {
     "tiny": {"lr": 1e-3, "warmup_steps": 100, "schedule": "cosine", "freeze_text": True, "augment_geometry": False,
-             "start_weight": 1.0, "grad_clip_value": 0.0, "batch_size": 64, "vision_steps": 1500,
-             "placement_renders": 5000, "placement_batch": 32},
+             "start_weight": 1.0, "grad_clip_value": 0.0, "batch_size": 64, "vision_steps": 3000,
+             "placement_renders": 10000, "placement_batch": 32},
     "paper": {"lr": 1e-4, "warmup_steps": 1000, "schedule": "constant", "freeze_text": False,
               "augment_geometry": True, "start_weight": 0.0, "grad_clip_value": 0.0, "batch_size": 32,
               "vision_steps": 0, "placement_renders": 0, "placement_batch": 16},
