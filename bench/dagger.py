@@ -3,8 +3,8 @@
 Does a DAgger round improve a policy? It starts from a checkpoint of a `bench.learning` workspace (`--home`, the
 same DIR that run kept) that succeeds on part of the held-out seeds: by default the one of that run's scored
 checkpoints whose strict success is nearest 40 %. One round runs on this CPU, as `abc dagger` runs it: rollouts
-of the policy with the scripted expert taking over when it stalls or strays, recorded and prepared, then
-training from the checkpoint on the 80:10:10 mixture (the parent's own data as its run drew it, the
+of the policy with the scripted expert taking over when it stalls, pushes the bottle or strays, recorded and
+prepared, then training from the checkpoint on the 80:10:10 mixture (the parent's own data as its run drew it, the
 intervention segments, the rest of the round). Printed: strict success and progress before and after over the
 same held-out seeds, with 95 % intervals (Wilson per checkpoint; a paired bootstrap over seeds for the change),
 the intervention ratio, and the round's wall time by stage, with the machine's load at start and end.
@@ -77,6 +77,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=400, help="training steps of the round")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--push-m", type=float, default=0.015, help="the expert takes over when the policy has "
+                        "pushed the bottle this far (m) along the table; 0: never")
     parser.add_argument("--workers", type=int, default=2, help="sim processes for rollouts and evaluation")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads of the round's training (default: the cores this process may use)")
@@ -94,8 +96,9 @@ def main() -> None:
     start = args.checkpoint or starting_checkpoint(catalog, spec, args.trials)
     seconds = trial_cap(catalog, start, spec, args.trials, args.seconds)
     row = dagger_round(start, spec, episodes=args.episodes, eval_trials=args.trials, eval_seconds=seconds,
-                       workers=args.workers, train=DaggerConfig(steps=args.steps, batch_size=args.batch_size,
-                                                                lr=args.lr, warmup_steps=20, threads=args.threads))
+                       push_m=args.push_m or None, workers=args.workers,
+                       train=DaggerConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=20,
+                                          threads=args.threads))
     before = trial_results(catalog, start, spec, EVAL_SEED, args.trials)
     after = trial_results(catalog, row["new_checkpoint"], spec, EVAL_SEED, args.trials)
     b, a = (np.array([float(s) for _, s in r]) for r in (before, after))

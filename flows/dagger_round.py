@@ -1,8 +1,8 @@
 """dagger-round: roll out the current policy with the scripted expert watching (unattended in sim: it takes
-over through a simulated passive leader when progress stalls or the policy strays), or take the rollouts an
-operator collected on a station (`abc robot dagger`), record every rollout,
-prepare the episodes, continue training from the current checkpoint on the 80:10:10 mixture (previous data,
-this round's intervention segments, the rest of the round), score both checkpoints in sim, record the round.
+over through a simulated passive leader when progress stalls, the policy pushes an object or strays), or take the
+rollouts an operator collected on a station (`abc robot dagger`), record every rollout, prepare the episodes,
+continue training from the current checkpoint on the 80:10:10 mixture (previous data, this round's intervention
+segments, the rest of the round), score both checkpoints in sim, record the round.
 A rerun with the same parameters resumes: recorded rollouts, prepared episodes, training and scored trials
 are all kept."""
 
@@ -25,8 +25,8 @@ from tasks.train import parent_checkpoint, run_training
 def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1", episodes: int = 4,
                  seed: int | None = None, eval_trials: int = 4, eval_seconds: float | None = None,
                  previous_where: str | None = None, previous_datasets: list[str] | None = None,
-                 expert: str = "careful", stall_s: float = 6.0, stray_s: float = 0.5, prefix: int = 1,
-                 horizon: int = 8, image_size: int = 224, workers: int = 2,
+                 expert: str = "careful", stall_s: float = 6.0, stray_s: float = 0.5, push_m: float | None = 0.015,
+                 prefix: int = 1, horizon: int = 8, image_size: int = 224, workers: int = 2,
                  train: DaggerConfig = DaggerConfig(), collected: str | None = None) -> dict:
     """`checkpoint`: where the round starts (default: the newest round's result for this task). `seed`: the
     rollouts' first seed (default: round r takes DAgger block r, so that no round replays another's placements).
@@ -36,10 +36,10 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
     the round trains from instead of its own sim rollouts."""
     plan = plan_round(checkpoint, task, episodes, seed, {"train": train.__dict__, "expert": expert,
                                                           "stall_s": stall_s, "stray_s": stray_s,
-                                                          "collected": collected})
+                                                          "push_m": push_m, "collected": collected})
     parent = parent_checkpoint(plan["checkpoint"])
     runner = {"prefix": prefix, "horizon": horizon, "expert": expert, "stall_s": stall_s, "stray_s": stray_s,
-              "max_seconds": eval_seconds}
+              "push_m": push_m, "max_seconds": eval_seconds}
     evaluation = dict(tasks=[task], trials=eval_trials, seed=EVAL_SEED, videos=1, runner=runner, workers=workers)
     out = Workspace.from_env().create().data_dir / "dagger" / plan["round_id"]
     clock = Stopwatch()

@@ -193,3 +193,60 @@ def test_one_tiny_round_updates_the_catalog_and_trains_a_child(workspace, tmp_pa
         (row["dataset"], f"{row['round_id']}-seed{DAGGER_SEED + 1:05d}"),
         (second["dataset"], f"{second['round_id']}-seed{DAGGER_SEED + DAGGER_BLOCK:05d}")]
     assert {t["seed"] for t in catalog.rows("SELECT seed FROM trials")} == {EVAL_SEED}
+
+
+class Pusher:
+    """A policy that sweeps its closed gripper along the table through the bottle, then holds still."""
+
+    prefix = 1
+
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self) -> None:
+        from abc_core.sim.experts.base import BASE, Driver, pose, style
+        from abc_core.sim.experts.bottles import side_of
+
+        driver = Driver(self.env.station, style("careful"), np.random.default_rng(0))
+        body = self.env.station.data.body("bottle0")
+        x, y, _ = body.xpos
+        side = side_of(y)
+        down = driver.grasp_rotation(side, np.array([x, y, 0.01]), body.xmat.reshape(3, 3)[:, 2], BASE[side])
+
+        def sweep():
+            yield from driver.move("over", 1.0, {side: pose([x - 0.1, y, 0.1], down)}, {side: 0.0})
+            yield from driver.move("down", 0.5, {side: pose([x - 0.1, y, 0.01], down)})
+            yield from driver.move("push", 1.5, {side: pose([x + 0.1, y, 0.01], down)})
+            while True:
+                yield from driver.hold("still", 1.0)
+
+        self.steps = sweep()
+
+    def act(self, observation: dict) -> np.ndarray:
+        return next(self.steps)[0]
+
+    def handoff(self, executed) -> None:
+        pass
+
+
+def test_the_expert_takes_over_as_soon_as_the_policy_pushes_the_bottle(tmp_path):
+    """The push trigger: the expert takes over within a step of the bottle having slid push_m along the table,
+    seconds before the stall trigger would, so the segment starts about where the bottle lay; it then succeeds."""
+    from abc_core import layout
+    from abc_core.dagger.sim import TeleopTrigger, dagger_rollout
+    from abc_core.eval.sim import make_env
+
+    env = make_env("bottles", 0, "fast", 64, bottles=1)
+    trigger = TeleopTrigger(stall_s=6.0, push_m=0.015)
+    try:
+        stats = dagger_rollout(env, Pusher(env), 0, tmp_path, "pushed", trigger=trigger)
+    finally:
+        env.close()
+    flags = np.load(stats.folder / "interventions.npy")
+    world = np.load(stats.folder / "environment_state.npy")[:, :3]
+    slid = np.linalg.norm(world[:, :2] - world[0, :2], axis=1)
+    pushed_at, took_over = int(np.argmax(slid > trigger.push_m)), int(np.argmax(flags))
+    assert slid.max() > trigger.push_m and flags.any()
+    assert pushed_at <= took_over <= pushed_at + 2 < trigger.stall_s * layout.FPS
+    assert slid[took_over] < 2 * trigger.push_m  # the push had not gone far
+    assert stats.interventions == 1 and stats.strict_success

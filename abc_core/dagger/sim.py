@@ -3,7 +3,10 @@ simulated passive leader arm whose poses go through the same delta + IK mapping 
 rollout is recorded, policy and intervention segments alike, with a per-step intervention flag.
 
 When the expert takes over (`TeleopTrigger`):
-- progress stalls: the rubric score has not risen for `stall_s` seconds of policy control, or
+- progress stalls: the rubric score has not risen for `stall_s` seconds of policy control,
+- the policy pushes an object: one has slid more than `push_m` in the table's plane, without being lifted, since
+  the policy took control or last raised the score. This takes over before the push has gone far, so the segment
+  starts where the object lay (a head that holds the objects' starting poses is told the truth), or
 - the policy leaves the expert's path: a commanded tool point outside the region the expert's own motions stay
   in (`PATH_BOX`, the table area from just above its surface to 0.45 m) for `stray_s` seconds.
 It hands back at the first phase change after it raised the score (it fixed what was stuck), or when its
@@ -36,6 +39,22 @@ PATH_BOX = ((0.05, 0.70), (CENTRE_Y - 0.55, CENTRE_Y + 0.55), (-0.005, 0.45))  #
 class TeleopTrigger:
     stall_s: float = 6.0
     stray_s: float = 0.5
+    #: None: no push trigger. The careful and fast experts' own grasps roll a bottle up to 1 cm (README: learning)
+    push_m: float | None = 0.015
+    lift_m: float = 0.02  #: an object that rose this much is held, not pushed
+
+
+def objects(observation: dict) -> np.ndarray:
+    """(objects, 3): the free objects' positions, from the recorded environment state."""
+    return observation["environment_state"].reshape(-1, layout.OBJECT_POSE)[:, :3]
+
+
+def pushed(rest: np.ndarray, now: np.ndarray, trigger: TeleopTrigger) -> bool:
+    """Has an object slid more than `trigger.push_m` from `rest` in the table's plane, while it stayed down?"""
+    if trigger.push_m is None:
+        return False
+    slid = np.linalg.norm(now[:, :2] - rest[:, :2], axis=1) > trigger.push_m
+    return bool(np.any(slid & (now[:, 2] - rest[:, 2] < trigger.lift_m)))
 
 
 @dataclass
@@ -72,6 +91,7 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
     labels: list[str] = []
     best, last_gain, strayed, scored_at_takeover, raised = 0, 0, 0, 0, False
     info, label, recording = None, "", 0.0
+    rest = objects(obs)  # where the objects lay when the policy took (back) control or last raised the score
     limit = round(env.task.time_limit_s * layout.FPS)
     with EpisodeRecorder(out, episode_id, env.task.name) as recorder:
         for step in range(limit):
@@ -79,7 +99,7 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
                 action = runner.act(obs)
                 strayed = strayed + 1 if off_path(ik, action) else 0
                 stalled = step - last_gain > trigger.stall_s * layout.FPS
-                if stalled or strayed > trigger.stray_s * layout.FPS:
+                if stalled or pushed(rest, objects(obs), trigger) or strayed > trigger.stray_s * layout.FPS:
                     machine.press()
                     driver = Driver(env.station, style(expert_style), rng, start=obs["state"])
                     expert = expert_for(env.task.name)(env.task, driver)
@@ -94,7 +114,7 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
                 if planned is None or (raised and label != previous):
                     mapping.stop()
                     runner.handoff(machine.press().prefix)
-                    last_gain, label = step, ""
+                    last_gain, label, rest = step, "", objects(obs)
                     action = runner.act(obs)
             teleop = machine.executed(action)
             t0 = time.perf_counter()
@@ -103,7 +123,7 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
             labels.append(label if teleop else "")
             obs, info = env.step(action)
             if info.rubric.score > best:
-                best, last_gain = info.rubric.score, step
+                best, last_gain, rest = info.rubric.score, step, objects(obs)
                 raised = raised or (teleop and best > scored_at_takeover)
             if info.done:
                 break
