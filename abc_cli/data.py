@@ -243,12 +243,14 @@ def merge(datasets: list[str] = typer.Argument(..., help="the datasets to merge"
 @app.command()
 def check(dataset: str | None = typer.Option(None, "--dataset", "-d", help="default: every dataset"),
           recheck: bool = typer.Option(False, "--recheck", help="check the episodes checked before again"),
-          limit: int = typer.Option(30, "--limit", help="flagged episodes listed")) -> None:
+          limit: int = typer.Option(30, "--limit", help="flagged episodes listed"),
+          workers: int = typer.Option(2, "--workers", "-j", help="episodes checked at once")) -> None:
     """Quality checks of the indexed episodes (frozen cameras, joint limits, velocity spikes, grippers, idle share;
     the duration against the task's in the `episode_flags` view). prepare-data runs them too."""
     from flows.quality import quality
+    from tasks.fanout import on_runner
 
-    result = quality(dataset, recheck)
+    result = on_runner(quality, workers=workers)(dataset, recheck)
     console.print(f"checked {result['checked']} episodes, {result['failed']} failed")
     flagged = _catalog().rows(
         "SELECT dataset, episode_id, canonical_task AS task, flags, frozen_steps, frozen_camera, out_of_range, "

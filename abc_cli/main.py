@@ -132,9 +132,10 @@ def ingest(path: Path, format: Format = FORMAT_OPT, dataset: str | None = DATASE
     """Record the episodes under PATH in the catalog."""
     _check_paths([path], format)
     options = _options(mapping)
-    from flows.ingest import ingest_with
+    from flows.ingest import ingest as flow
+    from tasks.fanout import on_runner
 
-    _run_stage(ingest_with(runner.value, workers, dask_address), str(path), format.value, dataset, task, category,
+    _run_stage(on_runner(flow, runner.value, workers, dask_address), str(path), format.value, dataset, task, category,
                options, val_fraction)
 
 
@@ -143,17 +144,20 @@ def reencode(dataset: str | None = DATASET_OPT, workers: int = WORKERS_OPT, runn
              dask_address: str | None = DASK_OPT, image_size: int = typer.Option(224, "--image-size"),
              cache: str | None = CACHE_OPT) -> None:
     """Write the training cache of every ingested episode."""
-    from flows.reencode import reencode_with
+    from flows.reencode import reencode as flow
+    from tasks.fanout import on_runner
 
-    _run_stage(reencode_with(runner.value, workers, dask_address), dataset, image_size, workers, cache)
+    _run_stage(on_runner(flow, runner.value, workers, dask_address), dataset, image_size, workers, cache)
 
 
 @app.command()
-def index(dataset: str | None = DATASET_OPT) -> None:
+def index(dataset: str | None = DATASET_OPT, workers: int = WORKERS_OPT, runner: Runner = RUNNER_OPT,
+          dask_address: str | None = DASK_OPT) -> None:
     """Verify encoded episodes through the frame index and refresh norm stats."""
     from flows.index import index as flow
+    from tasks.fanout import on_runner
 
-    _run_stage(flow, dataset)
+    _run_stage(on_runner(flow, runner.value, workers, dask_address), dataset)
 
 
 @app.command("prepare-data")
@@ -321,6 +325,8 @@ def dagger(checkpoint: str | None = typer.Argument(None, help="where to start (d
            episodes: int = typer.Option(4, "--episodes", "-n"), eval_trials: int = typer.Option(4, "--eval-trials"),
            stall_s: float = typer.Option(6.0, "--stall-s", help="the expert takes over after this long without "
                                          "progress"),
+           push_m: float = typer.Option(0.015, "--push-m", help="the expert takes over when the policy has pushed "
+                                        "an object this far (m) along the table; 0: never"),
            workers: int = typer.Option(2, "--workers", "-j", help="rollout and trial processes"),
            collected: Path | None = typer.Option(None, "--collected", help="episodes collected on a station "
                                                  "(abc robot dagger) to train from, instead of sim rollouts"),
@@ -331,8 +337,9 @@ def dagger(checkpoint: str | None = typer.Argument(None, help="where to start (d
     from flows.dagger_round import dagger_round
 
     try:
-        row = dagger_round(checkpoint, task, episodes, eval_trials=eval_trials, stall_s=stall_s, workers=workers,
-                           train=train, collected=str(collected) if collected else None)
+        row = dagger_round(checkpoint, task, episodes, eval_trials=eval_trials, stall_s=stall_s,
+                           push_m=push_m or None, workers=workers, train=train,
+                           collected=str(collected) if collected else None)
     except (KeyError, ValueError) as e:
         fail(str(e).strip("'\""))
     console.print(row)

@@ -27,24 +27,25 @@ CONFIGS = (("threads", 1), ("threads", 2), ("processes", 2), ("dask", 2))
 
 def run(config: tuple[str, int], raw: Path, home: Path) -> dict[str, float]:
     from flows.index import index
-    from flows.ingest import ingest_with
+    from flows.ingest import ingest
     from flows.quality import quality
-    from flows.reencode import reencode_with
+    from flows.reencode import reencode
+    from tasks.fanout import on_runner
 
     runner, workers = config
     os.environ["ABC_HOME"] = str(home)
     times = {}
     t0 = time.perf_counter()
-    ingest_with(runner, workers)(str(raw), "recorder", "bench")
+    on_runner(ingest, runner, workers)(str(raw), "recorder", "bench")
     times["ingest"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    reencode_with(runner, workers)("bench", 224, workers)
+    on_runner(reencode, runner, workers)("bench", 224, workers)
     times["re-encode"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    index("bench")
+    on_runner(index, runner, workers)("bench")
     times["index"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    quality("bench")
+    on_runner(quality, runner, workers)("bench")
     times["quality"] = time.perf_counter() - t0
     return times
 

@@ -7,11 +7,11 @@ from prefect import flow, get_run_logger
 from abc_core.workspace import Workspace
 from catalog import Catalog
 from flows.outcome import check_done
-from tasks.fanout import fan_out
+from tasks.fanout import fan_out, task_runner
 from tasks.index import index_episode, norm_stats, record_indexed
 
 
-@flow(name="index")
+@flow(name="index", task_runner=task_runner())
 def index(dataset: str | None = None, samples: int = 8) -> dict:
     logger = get_run_logger()
     ws = Workspace.from_env().create()

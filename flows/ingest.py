@@ -22,7 +22,7 @@ def dataset_name(path: Path) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(path).resolve().name).lstrip("._-").rstrip("-")[:128] or "dataset"
 
 
-@flow(name="ingest")
+@flow(name="ingest", task_runner=task_runner())
 def ingest(path: str, format: str = "auto", dataset: str | None = None, task: str | None = None,
            category: str | None = None, options: dict | None = None, val_fraction: float = 0.1) -> dict:
     logger = get_run_logger()
@@ -57,7 +57,3 @@ def ingest(path: str, format: str = "auto", dataset: str | None = None, task: st
     return {"dataset": dataset, "format": format, "found": len(uris), "ingested": len(results) - len(failed),
             "skipped": len(uris) - len(todo), "failed": len(failed)}
 
-
-def ingest_with(runner: str = "threads", workers: int = 2, dask_address: str | None = None):
-    """The ingest flow on a chosen task runner (threads, processes, or dask)."""
-    return ingest.with_options(task_runner=task_runner(runner, workers, dask_address))

@@ -7,10 +7,11 @@ from prefect import flow, get_run_logger
 
 from abc_core.workspace import Workspace
 from flows.index import index
-from flows.ingest import ingest_with
+from flows.ingest import ingest
 from flows.outcome import NothingDone
 from flows.quality import quality
-from flows.reencode import reencode_with
+from flows.reencode import reencode
+from tasks.fanout import on_runner
 from tasks.summary import publish_summary
 
 
@@ -30,20 +31,21 @@ def prepare_data(paths: list[str], format: str = "auto", dataset: str | None = N
                  image_size: int = 224, workers: int = 2, runner: str = "threads",
                  dask_address: str | None = None, cache: str | None = None) -> dict:
     """Fails (`NothingDone`) when not one episode of the datasets is usable at the end."""
+    def on(stage):
+        return on_runner(stage, runner, workers, dask_address)
+
     ingested, datasets = [], set()
     for p in paths:
         try:
-            ingested.append(ingest_with(runner, workers, dask_address)(p, format, dataset, task, category, options,
-                                                                      val_fraction))
+            ingested.append(on(ingest)(p, format, dataset, task, category, options, val_fraction))
             datasets.add(ingested[-1]["dataset"])
         except NothingDone as e:
             get_run_logger().warning("%s", e)
             datasets |= {e.dataset} - {None}
     datasets = sorted(datasets)
-    encoded = [_stage(reencode_with(runner, workers, dask_address), ds, image_size, workers, cache)
-               for ds in datasets]
-    indexed = [_stage(index, ds) for ds in datasets]
-    checked = [quality(ds) for ds in datasets]
+    encoded = [_stage(on(reencode), ds, image_size, workers, cache) for ds in datasets]
+    indexed = [_stage(on(index), ds) for ds in datasets]
+    checked = [on(quality)(ds) for ds in datasets]
     summary = publish_summary(str(Workspace.from_env().catalog_path), datasets)
     if not any(r["status"] == "indexed" for r in summary["by_status"]):
         raise NothingDone(f"{', '.join(datasets) or 'no dataset'}: no usable episode ({summary['failures']} "

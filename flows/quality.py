@@ -8,11 +8,11 @@ from prefect import flow, get_run_logger
 
 from abc_core.workspace import Workspace
 from catalog import Catalog
-from tasks.fanout import fan_out
+from tasks.fanout import fan_out, task_runner
 from tasks.quality import check_quality
 
 
-@flow(name="quality")
+@flow(name="quality", task_runner=task_runner())
 def quality(dataset: str | None = None, recheck: bool = False) -> dict:
     logger = get_run_logger()
     catalog = Catalog(Workspace.from_env().create().catalog_path)

@@ -17,7 +17,7 @@ def _todo(catalog: Catalog, dataset: str | None) -> list[dict]:
     return [r for r in rows if r["status"] == "ingested" or r["failed_stage"] == "reencode"]
 
 
-@flow(name="reencode")
+@flow(name="reencode", task_runner=task_runner())
 def reencode(dataset: str | None = None, image_size: int = 224, workers: int = 2, cache: str | None = None) -> dict:
     """`cache`: an s3://bucket/prefix to keep the training cache in (episodes go to <prefix>/<dataset>/...);
     by default, and for datasets already placed, where the dataset's cache is."""
@@ -55,7 +55,3 @@ def reencode(dataset: str | None = None, image_size: int = 224, workers: int = 2
     return {"encoded": len(results) - len(failed), "failed": len(failed),
             "steps": sum(r.get("num_steps", 0) for r in results)}
 
-
-def reencode_with(runner: str = "threads", workers: int = 2, dask_address: str | None = None):
-    """The reencode flow on a chosen task runner (threads, processes, or dask)."""
-    return reencode.with_options(task_runner=task_runner(runner, workers, dask_address))

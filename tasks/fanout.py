@@ -41,6 +41,13 @@ def task_runner(kind: str = "threads", workers: int = 2, dask_address: str | Non
     raise ValueError(f"unknown runner {kind!r}; expected one of {', '.join(RUNNERS)}")
 
 
+def on_runner(flow, runner: str = "threads", workers: int = 2, dask_address: str | None = None):
+    """A data flow (ingest, reencode, index, quality) whose episode tasks run on a chosen task runner (threads,
+    processes, or dask) with `workers` of them. Each flow's own default is 2 threads: Prefect's default thread pool
+    has no bound, a thread per episode (300 episodes built 300 station models at once in the quality check)."""
+    return flow.with_options(task_runner=task_runner(runner, workers, dask_address))
+
+
 def fan_out(function: Callable, jobs: Sequence[tuple], description: str, *, workers: int = 2,
             processes: bool = False) -> list:
     """`function(*job)` for every job, results in job order. `function` is a Prefect task submitted to the

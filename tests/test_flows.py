@@ -106,10 +106,11 @@ def test_lerobot_dataset_with_a_missing_video_file(workspace, tmp_path):
 
 def test_reencode_on_a_dask_local_cluster(workspace, tmp_path):
     from flows.ingest import ingest
-    from flows.reencode import reencode_with
+    from flows.reencode import reencode
+    from tasks.fanout import on_runner
 
     synthetic.write_dataset(tmp_path / "rec", episodes=2, seconds=1.0)
     ingest(str(tmp_path / "rec"), "recorder", "rec")
-    result = reencode_with("dask", workers=2)("rec")
+    result = on_runner(reencode, "dask", workers=2)("rec")
     assert result["encoded"] == 2 and result["failed"] == 0
     assert {r["status"] for r in episodes_by_status(workspace).values()} == {"encoded"}

@@ -1,6 +1,9 @@
 """Episode quality checks on a rendered sim demonstration and crafted bad copies of it: each check flags its
 own defect and nothing else, prepare-data runs them, and an unreadable cache fails only its episode."""
 
+import threading
+import time
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -41,8 +44,28 @@ def moving_stretch(ep) -> tuple[int, str]:
     raise AssertionError("no arm moves for 15 steps in the demo")
 
 
+class Overlap:
+    """Wraps a function and counts how many calls of it ran at once, at most."""
+
+    def __init__(self, function):
+        self.function, self.running, self.most, self.lock = function, 0, 0, threading.Lock()
+
+    def __call__(self, *args, **kwargs):
+        with self.lock:
+            self.running += 1
+            self.most = max(self.most, self.running)
+        try:
+            time.sleep(0.2)  # long enough that unbounded workers would all overlap
+            return self.function(*args, **kwargs)
+        finally:
+            with self.lock:
+                self.running -= 1
+
+
 @pytest.mark.usefixtures("prefect_harness")
-def test_each_check_flags_its_defect(demo, workspace, tmp_path):
+def test_each_check_flags_its_defect(demo, workspace, tmp_path, monkeypatch):
+    import tasks.index
+    import tasks.quality
     from flows.prepare_data import prepare_data
 
     ep, frames = demo
@@ -69,7 +92,11 @@ def test_each_check_flags_its_defect(demo, workspace, tmp_path):
     write(raw, ep, frames[:1] * pad + frames, "idle", states=np.vstack([ep.states[:1].repeat(pad, 0), ep.states]),
           actions=np.vstack([ep.actions[:1].repeat(pad, 0), ep.actions]))
 
+    checks, indexing = Overlap(tasks.quality.check_episode), Overlap(tasks.index.verify_index)
+    monkeypatch.setattr(tasks.quality, "check_episode", checks)
+    monkeypatch.setattr(tasks.index, "verify_index", indexing)
     result = prepare_data([str(raw)], "recorder", "checks", val_fraction=0.0, image_size=64)
+    assert checks.most == indexing.most == 2  # its 2 workers, not a thread per episode
     assert result["quality"] == [{"checked": 6, "failed": 0, "flags": {
         "frozen camera": 1, "out of range": 1, "velocity spike": 1, "gripper range": 1, "idle": 1}}]
     catalog = Catalog(workspace.catalog_path)
