@@ -325,8 +325,9 @@ def dagger(checkpoint: str | None = typer.Argument(None, help="where to start (d
            episodes: int = typer.Option(4, "--episodes", "-n"), eval_trials: int = typer.Option(4, "--eval-trials"),
            stall_s: float = typer.Option(6.0, "--stall-s", help="the expert takes over after this long without "
                                          "progress"),
-           push_m: float = typer.Option(0.015, "--push-m", help="the expert takes over when the policy has pushed "
-                                        "an object this far (m) along the table; 0: never"),
+           push_m: float | None = typer.Option(None, "--push-m", help="the expert takes over when the policy has "
+                                               "pushed an object this far (m) along the table; default: the task's "
+                                               "(bottles 0.015); 0: never"),
            workers: int = typer.Option(2, "--workers", "-j", help="rollout and trial processes"),
            collected: Path | None = typer.Option(None, "--collected", help="episodes collected on a station "
                                                  "(abc robot dagger) to train from, instead of sim rollouts"),
@@ -338,7 +339,7 @@ def dagger(checkpoint: str | None = typer.Argument(None, help="where to start (d
 
     try:
         row = dagger_round(checkpoint, task, episodes, eval_trials=eval_trials, stall_s=stall_s,
-                           push_m=push_m or None, workers=workers, train=train,
+                           push_m=push_m, workers=workers, train=train,
                            collected=str(collected) if collected else None)
     except (KeyError, ValueError) as e:
         fail(str(e).strip("'\""))

@@ -8,11 +8,15 @@ prepared, then training from the checkpoint on the 80:10:10 mixture (the parent'
 intervention segments, the rest of the round). Printed: strict success and progress before and after over the
 same held-out seeds, with 95 % intervals (Wilson per checkpoint; a paired bootstrap over seeds for the change),
 the intervention ratio, and the round's wall time by stage, with the machine's load at start and end.
+`--control` also trains from the same checkpoint with the same settings on its own data alone (no rollouts) and
+scores it on the same seeds: the round's gain over that is what its rollouts taught, not its extra steps.
 """
 
 from __future__ import annotations
 
 import argparse
+import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +69,31 @@ def moved_at_interventions(catalog, dataset: str) -> np.ndarray:
     return np.array(moved)
 
 
+def control(catalog, start: str, train) -> str:
+    """Train from `start` as a round would (`train`, a DaggerConfig), on the data the checkpoint's run was trained
+    on, drawn as that run drew it, and nothing else; the last checkpoint. A rerun resumes the same run."""
+    from prefect import flow
+
+    from abc_core.train import TrainJob
+    from tasks.train import digest, parent_checkpoint, run_training
+
+    parent = parent_checkpoint(start)
+    job = TrainJob.load(Path(catalog.run(catalog.checkpoint(start)["run_id"])["run_dir"]) / "job.json")
+    data = {"train": [asdict(e) for e in job.train_episodes], "val": [asdict(e) for e in job.val_episodes]}
+    run_id = f"control-{digest({'checkpoint': start, 'train': train.__dict__})}"
+    trained = flow(name="dagger-control")(run_training)
+    return trained("finetune", run_id, parent.policy, train, data, mixture=job.mixture,
+                   selection={"control_of": start}, parent=parent)["last"]
+
+
+def paired_change(before: list, after: list):
+    """Mean change in strict success over the same seeds, and its 95 % interval (a paired bootstrap)."""
+    b, a = (np.array([float(s) for _, s in r]) for r in (before, after))
+    interval = bootstrap((b, a), lambda x, y: np.mean(y - x), paired=True, vectorized=False, n_resamples=10_000,
+                         confidence_level=0.95, method="percentile", random_state=0).confidence_interval
+    return a.mean() - b.mean(), interval
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--home", type=Path, required=True, help="a bench.learning workspace")
@@ -77,11 +106,13 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=400, help="training steps of the round")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--lr", type=float, default=1e-4)
-    parser.add_argument("--push-m", type=float, default=0.015, help="the expert takes over when the policy has "
-                        "pushed the bottle this far (m) along the table; 0: never")
+    parser.add_argument("--push-m", type=float, default=None, help="the expert takes over when the policy has "
+                        "pushed the bottle this far (m) along the table (default: the task's, 0.015); 0: never")
     parser.add_argument("--workers", type=int, default=2, help="sim processes for rollouts and evaluation")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads of the round's training (default: the cores this process may use)")
+    parser.add_argument("--control", action="store_true", help="also train as the round does on the checkpoint's "
+                        "own data alone, and score that on the same seeds")
     args = parser.parse_args()
     console = Console(width=200)
     load_start = machine_load()
@@ -90,32 +121,42 @@ def main() -> None:
     from abc_core.workspace import Workspace
     from catalog import Catalog
     from flows.dagger_round import dagger_round
+    from flows.sim_eval import sim_eval
 
     spec = f"bottles:bottles={args.bottles}"
     catalog = Catalog(Workspace.from_env().catalog_path)
     start = args.checkpoint or starting_checkpoint(catalog, spec, args.trials)
     seconds = trial_cap(catalog, start, spec, args.trials, args.seconds)
+    train = DaggerConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=20,
+                         threads=args.threads)
     row = dagger_round(start, spec, episodes=args.episodes, eval_trials=args.trials, eval_seconds=seconds,
-                       push_m=args.push_m or None, workers=args.workers,
-                       train=DaggerConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=20,
-                                          threads=args.threads))
-    before = trial_results(catalog, start, spec, EVAL_SEED, args.trials)
-    after = trial_results(catalog, row["new_checkpoint"], spec, EVAL_SEED, args.trials)
-    b, a = (np.array([float(s) for _, s in r]) for r in (before, after))
-    change = bootstrap((b, a), lambda x, y: np.mean(y - x), paired=True, vectorized=False, n_resamples=10_000,
-                       confidence_level=0.95, method="percentile", random_state=0).confidence_interval
+                       push_m=args.push_m, workers=args.workers, train=train)
+    rows = {start: trial_results(catalog, start, spec, EVAL_SEED, args.trials),
+            row["new_checkpoint"]: trial_results(catalog, row["new_checkpoint"], spec, EVAL_SEED, args.trials)}
+    before, after = rows[start], rows[row["new_checkpoint"]]
+    comparisons = [("change in strict success", before)]
+    if args.control:
+        t0 = time.perf_counter()
+        alone = control(catalog, start, train)
+        sim_eval([alone], [spec], trials=args.trials, seed=EVAL_SEED, videos=0, workers=args.workers,
+                 max_seconds=seconds)
+        rows[f"{alone} (no rollouts)"] = trial_results(catalog, alone, spec, EVAL_SEED, args.trials)
+        comparisons.append(("the round against the same training without rollouts", rows[f"{alone} (no rollouts)"]))
+        row["timings"]["control (training and evaluation)"] = time.perf_counter() - t0
 
     table = Table(title=f"one DAgger round on bottles ({args.bottles}) from {start}: {args.episodes} rollouts, "
                         f"{args.steps} steps at batch {args.batch_size}, LR {args.lr:g}; {args.trials} held-out seeds")
     for column in ("checkpoint", "progress", "strict success [95% CI]"):
         table.add_column(column)
-    for name, results in ((start, before), (row["new_checkpoint"], after)):
+    for name, results in rows.items():
         s = success(results)
         table.add_row(name, f"{s[0]:.0%}", f"{s[1]:.0%} [{s[2]:.0%}–{s[3]:.0%}]")
     console.print(table)
-    verdict = "an improvement beyond its interval" if change.low > 0 else "not beyond its interval"
-    console.print(f"change in strict success: {a.mean() - b.mean():+.0%} [95% CI {change.low:+.0%} to "
-                  f"{change.high:+.0%}, paired over seeds]: {verdict}")
+    for what, base in comparisons:
+        mean, interval = paired_change(base, after)
+        verdict = "an improvement beyond its interval" if interval.low > 0 else "not beyond its interval"
+        console.print(f"{what}: {mean:+.0%} [95% CI {interval.low:+.0%} to {interval.high:+.0%}, paired over "
+                      f"seeds]: {verdict}")
     console.print(f"intervention ratio {row['intervention_ratio']:.0%} of {row['steps']} rollout steps; round "
                   "wall time by stage: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in row["timings"].items()))
     moved = moved_at_interventions(catalog, row["dataset"])

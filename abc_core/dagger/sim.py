@@ -5,8 +5,9 @@ rollout is recorded, policy and intervention segments alike, with a per-step int
 When the expert takes over (`TeleopTrigger`):
 - progress stalls: the rubric score has not risen for `stall_s` seconds of policy control,
 - the policy pushes an object: one has slid more than `push_m` in the table's plane, without being lifted, since
-  the policy took control or last raised the score. This takes over before the push has gone far, so the segment
-  starts where the object lay (a head that holds the objects' starting poses is told the truth), or
+  the policy took control or last raised the score, in tasks that say how far (`SimTask.push_m`). This takes
+  over before the push has gone far, so the segment starts about where the object lay (a head that holds the
+  objects' starting poses is told the truth), or
 - the policy leaves the expert's path: a commanded tool point outside the region the expert's own motions stay
   in (`PATH_BOX`, the table area from just above its surface to 0.45 m) for `stray_s` seconds.
 It hands back at the first phase change after it raised the score (it fixed what was stuck), or when its
@@ -39,8 +40,7 @@ PATH_BOX = ((0.05, 0.70), (CENTRE_Y - 0.55, CENTRE_Y + 0.55), (-0.005, 0.45))  #
 class TeleopTrigger:
     stall_s: float = 6.0
     stray_s: float = 0.5
-    #: None: no push trigger. The careful and fast experts' own grasps roll a bottle up to 1 cm (README: learning)
-    push_m: float | None = 0.015
+    push_m: float | None = None  #: None: the task's own (SimTask.push_m); 0: never on a push
     lift_m: float = 0.02  #: an object that rose this much is held, not pushed
 
 
@@ -49,12 +49,12 @@ def objects(observation: dict) -> np.ndarray:
     return observation["environment_state"].reshape(-1, layout.OBJECT_POSE)[:, :3]
 
 
-def pushed(rest: np.ndarray, now: np.ndarray, trigger: TeleopTrigger) -> bool:
-    """Has an object slid more than `trigger.push_m` from `rest` in the table's plane, while it stayed down?"""
-    if trigger.push_m is None:
+def pushed(rest: np.ndarray, now: np.ndarray, push_m: float | None, lift_m: float) -> bool:
+    """Has an object slid more than `push_m` from `rest` in the table's plane, while it rose less than `lift_m`?"""
+    if not push_m:
         return False
-    slid = np.linalg.norm(now[:, :2] - rest[:, :2], axis=1) > trigger.push_m
-    return bool(np.any(slid & (now[:, 2] - rest[:, 2] < trigger.lift_m)))
+    slid = np.linalg.norm(now[:, :2] - rest[:, :2], axis=1) > push_m
+    return bool(np.any(slid & (now[:, 2] - rest[:, 2] < lift_m)))
 
 
 @dataclass
@@ -92,6 +92,7 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
     best, last_gain, strayed, scored_at_takeover, raised = 0, 0, 0, 0, False
     info, label, recording = None, "", 0.0
     rest = objects(obs)  # where the objects lay when the policy took (back) control or last raised the score
+    push_m = env.task.push_m if trigger.push_m is None else trigger.push_m
     limit = round(env.task.time_limit_s * layout.FPS)
     with EpisodeRecorder(out, episode_id, env.task.name) as recorder:
         for step in range(limit):
@@ -99,7 +100,8 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
                 action = runner.act(obs)
                 strayed = strayed + 1 if off_path(ik, action) else 0
                 stalled = step - last_gain > trigger.stall_s * layout.FPS
-                if stalled or pushed(rest, objects(obs), trigger) or strayed > trigger.stray_s * layout.FPS:
+                shoved = pushed(rest, objects(obs), push_m, trigger.lift_m)
+                if stalled or shoved or strayed > trigger.stray_s * layout.FPS:
                     machine.press()
                     driver = Driver(env.station, style(expert_style), rng, start=obs["state"])
                     expert = expert_for(env.task.name)(env.task, driver)
