@@ -121,3 +121,32 @@ def test_each_check_flags_its_defect(demo, workspace, tmp_path, monkeypatch):
     assert [(r["episode_id"], r["failed_stage"]) for r in failed] == [("spike", "quality")]
     assert "episode_spike" in failed[0]["error"]
     assert "spike" not in {r["episode_id"] for r in catalog.view("episode_flags")}
+
+
+class Frames:
+    """Stands in for a CacheEpisode: its stacked grey frames (top, left, right; each 224 square)."""
+
+    def __init__(self, frames):
+        self._frames = frames
+
+    def frames(self, mode):
+        assert mode == "gray"
+        return iter(self._frames)
+
+
+def test_a_fixed_camera_seeing_a_small_motion_and_a_slowly_turning_one_are_not_frozen():
+    from abc_core.data.quality import repeated_frames
+
+    rng = np.random.default_rng(0)
+    scene = rng.integers(60, 200, (3 * 224, 224)).astype(np.uint8)
+    frames, left = [], scene[224:448].copy()
+    for t in range(12):
+        frame = scene.copy()
+        frame[20:28, 20 + 10 * t:28 + 10 * t] = 255  # top camera: an 8×8 px gripper crossing its view (0.1 % of it)
+        left += rng.random(left.shape) < 0.4  # left: a slow change, 0.4 levels a step on average
+        frame[224:448] = left
+        frames.append(frame)  # right: frozen
+    repeated = repeated_frames(Frames(frames))
+    assert not repeated[1:, 0].any()  # each step changes 128 px by 60+ levels, a mean change under 0.5
+    assert repeated[1:, 1].sum() <= 6  # each step is under the mean's threshold, but they add up
+    assert repeated[1:, 2].all()

@@ -18,8 +18,13 @@ from abc_core.video.cache import CacheEpisode
 
 @dataclass(frozen=True)
 class Thresholds:
-    #: mean absolute grey-level change (0-255) below which a camera's frame repeats the previous one
+    #: a camera's frame repeats the previous one where its mean absolute grey-level change (0-255) is below
+    #: `same_frame` and fewer than `same_frame_share` of its pixels changed by more than `changed_level`. A wrist
+    #: camera turning over the table changes every pixel a little; the fixed top camera's view of a moving arm
+    #: changes few pixels, by much (the mean alone called 92 % of the bottles demonstrations' top cameras frozen)
     same_frame: float = 0.5
+    same_frame_share: float = 0.001
+    changed_level: int = 8
     #: an arm joint moving more than this (rad) during a repeat makes it a frozen camera, not a still scene
     moved_rad: float = 0.02
     frozen_steps: int = 5  #: a repeat this long (steps) while moving is flagged
@@ -60,16 +65,20 @@ def joint_limits() -> tuple[np.ndarray, np.ndarray]:
 
 
 def repeated_frames(episode: CacheEpisode, thresholds: Thresholds = Thresholds()) -> np.ndarray:
-    """(T, cameras) bool: whether each camera's frame repeats the previous step's (step 0: False)."""
+    """(T, cameras) bool: whether each camera's frame repeats the last one it showed that was not a repeat (step
+    0: False). Against that frame, a camera moving slowly adds its changes up; a frozen one shows none."""
     cameras = len(layout.CAMERA_ROLES)  # stacked top to bottom, each square
-    rows, previous = [], None
+    rows, shown = [], None
     for frame in episode.frames("gray"):
         grey = frame.astype(np.int16).reshape(cameras, frame.shape[0] // cameras, frame.shape[1])
-        if previous is None:
+        if shown is None:
             rows.append(np.zeros(cameras, bool))
-        else:
-            rows.append(np.abs(grey - previous).mean(axis=(1, 2)) < thresholds.same_frame)
-        previous = grey
+            shown = grey
+            continue
+        change = np.abs(grey - shown)
+        changed = (change > thresholds.changed_level).mean(axis=(1, 2))
+        rows.append((change.mean(axis=(1, 2)) < thresholds.same_frame) & (changed < thresholds.same_frame_share))
+        shown = np.where(rows[-1][:, None, None], shown, grey)
     return np.array(rows, bool).reshape(-1, cameras)
 
 
