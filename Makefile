@@ -54,7 +54,7 @@ bench: $(BIN)/.installed system
 # other core, 240 sim trials); the workspace is kept for bench-dagger
 LEARNING_HOME ?= .bench-learning
 bench-learning: $(BIN)/.installed system
-	$(BIN)/python -m bench.learning --privileged --home $(LEARNING_HOME) --plot $(LEARNING_HOME)/learning.png
+	$(BIN)/python -m bench.learning --privileged --episodes 300 --home $(LEARNING_HOME) --plot $(LEARNING_HOME)/learning.png
 
 # does a DAgger round improve it? (after bench-learning, from its checkpoint nearest 40 % success)
 bench-dagger: $(BIN)/.installed system

@@ -81,7 +81,7 @@ def control(catalog, start: str, train) -> str:
     job = TrainJob.load(Path(catalog.run(catalog.checkpoint(start)["run_id"])["run_dir"]) / "job.json")
     data = {"train": [asdict(e) for e in job.train_episodes], "val": [asdict(e) for e in job.val_episodes]}
     run_id = f"control-{digest({'checkpoint': start, 'train': train.__dict__})}"
-    trained = flow(name="dagger-control")(run_training)
+    trained = flow(name="dagger-control", validate_parameters=False)(run_training)
     return trained("finetune", run_id, parent.policy, train, data, mixture=job.mixture,
                    selection={"control_of": start}, parent=parent)["last"]
 

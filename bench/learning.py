@@ -142,13 +142,14 @@ def success(results: list[tuple[float, bool]]) -> tuple[float, float, float, flo
 
 
 def plot(curves: dict[str, list[tuple[float, tuple]]], flat: dict[str, tuple], title: str, path: Path) -> Path:
-    """Strict success (with its interval) against CPU-minutes per trained policy; references as lines."""
+    """Strict success (with its interval) against CPU-minutes per trained policy; references as lines. Each later
+    policy is drawn 0.8 CPU-minutes to the right, so that equal points at the same budget stay apart."""
     from abc_core.plots import pyplot, save_png
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for name, points in curves.items():
-        x = [m for m, _ in points]
+    for i, (name, points) in enumerate(curves.items()):
+        x = [m + 0.8 * i for m, _ in points]
         y = np.array([s[1] for _, s in points])
         err = np.array([[s[1] - s[2], s[3] - s[1]] for _, s in points]).T
         ax.errorbar(x, 100 * y, yerr=100 * err, marker="o", capsize=4, label=name)
