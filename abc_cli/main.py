@@ -326,8 +326,7 @@ def dagger(checkpoint: str | None = typer.Argument(None, help="where to start (d
            stall_s: float = typer.Option(6.0, "--stall-s", help="the expert takes over after this long without "
                                          "progress"),
            push_m: float | None = typer.Option(None, "--push-m", help="the expert takes over when the policy has "
-                                               "pushed an object this far (m) along the table; default: the task's "
-                                               "(bottles 0.015); 0: never"),
+                                               "pushed an object this far (m) along the table; default: never"),
            workers: int = typer.Option(2, "--workers", "-j", help="rollout and trial processes"),
            collected: Path | None = typer.Option(None, "--collected", help="episodes collected on a station "
                                                  "(abc robot dagger) to train from, instead of sim rollouts"),

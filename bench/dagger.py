@@ -107,7 +107,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--lr", type=float, default=1e-4)
     parser.add_argument("--push-m", type=float, default=None, help="the expert takes over when the policy has "
-                        "pushed the bottle this far (m) along the table (default: the task's, 0.015); 0: never")
+                        "pushed the bottle this far (m) along the table (default: never)")
     parser.add_argument("--workers", type=int, default=2, help="sim processes for rollouts and evaluation")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads of the round's training (default: the cores this process may use)")

@@ -32,7 +32,7 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
     rollouts' first seed (default: round r takes DAgger block r, so that no round replays another's placements).
     `previous_where`, `previous_datasets`: the earlier data, as SQL (train split); by default the data the parent
     checkpoint was trained on, drawn as its run drew it. `stall_s`, `stray_s`, `push_m`: when the expert takes
-    over (abc_core.dagger.sim.TeleopTrigger; push_m None: the task's own, 0: never on a push). `train`: the
+    over (abc_core.dagger.sim.TeleopTrigger; push_m None: never on a push). `train`: the
     training settings (a partial dict is filled
     from the DAgger recipe). `collected`: a folder of episodes collected on a station (`abc robot dagger`) that
     the round trains from instead of its own sim rollouts."""

@@ -237,7 +237,7 @@ def test_the_expert_takes_over_as_soon_as_the_policy_pushes_the_bottle(tmp_path)
     from abc_core.eval.sim import make_env
 
     env = make_env("bottles", 0, "fast", 64, bottles=1)
-    trigger = TeleopTrigger(stall_s=6.0)  # bottles' own push_m
+    trigger = TeleopTrigger(stall_s=6.0, push_m=0.015)
     try:
         stats = dagger_rollout(env, Pusher(env), 0, tmp_path, "pushed", trigger=trigger)
     finally:
@@ -245,7 +245,7 @@ def test_the_expert_takes_over_as_soon_as_the_policy_pushes_the_bottle(tmp_path)
     flags = np.load(stats.folder / "interventions.npy")
     world = np.load(stats.folder / "environment_state.npy")[:, :3]
     slid = np.linalg.norm(world[:, :2] - world[0, :2], axis=1)
-    push_m = env.task.push_m
+    push_m = trigger.push_m
     pushed_at, took_over = int(np.argmax(slid > push_m)), int(np.argmax(flags))
     assert slid.max() > push_m and flags.any()
     assert pushed_at <= took_over <= pushed_at + 2 < trigger.stall_s * layout.FPS

@@ -4,10 +4,10 @@ rollout is recorded, policy and intervention segments alike, with a per-step int
 
 When the expert takes over (`TeleopTrigger`):
 - progress stalls: the rubric score has not risen for `stall_s` seconds of policy control,
-- the policy pushes an object: one has slid more than `push_m` in the table's plane, without being lifted, since
-  the policy took control or last raised the score, in tasks that say how far (`SimTask.push_m`). This takes
-  over before the push has gone far, so the segment starts about where the object lay (a head that holds the
-  objects' starting poses is told the truth), or
+- where asked (`push_m`), the policy pushes an object: one has slid more than `push_m` in the table's plane,
+  without being lifted, since the policy took control or last raised the score. This takes over before the push
+  has gone far, so the segment starts about where the object lay (a head that holds the objects' starting poses
+  is told nearly the truth). Off by default: at 1.5 cm on bottles a round did worse than without (README), or
 - the policy leaves the expert's path: a commanded tool point outside the region the expert's own motions stay
   in (`PATH_BOX`, the table area from just above its surface to 0.45 m) for `stray_s` seconds.
 It hands back at the first phase change after it raised the score (it fixed what was stuck), or when its
@@ -40,7 +40,7 @@ PATH_BOX = ((0.05, 0.70), (CENTRE_Y - 0.55, CENTRE_Y + 0.55), (-0.005, 0.45))  #
 class TeleopTrigger:
     stall_s: float = 6.0
     stray_s: float = 0.5
-    push_m: float | None = None  #: None: the task's own (SimTask.push_m); 0: never on a push
+    push_m: float | None = None  #: None: never on a push
     lift_m: float = 0.02  #: an object that rose this much is held, not pushed
 
 
@@ -92,7 +92,6 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
     best, last_gain, strayed, scored_at_takeover, raised = 0, 0, 0, 0, False
     info, label, recording = None, "", 0.0
     rest = objects(obs)  # where the objects lay when the policy took (back) control or last raised the score
-    push_m = env.task.push_m if trigger.push_m is None else trigger.push_m
     limit = round(env.task.time_limit_s * layout.FPS)
     with EpisodeRecorder(out, episode_id, env.task.name) as recorder:
         for step in range(limit):
@@ -100,7 +99,7 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
                 action = runner.act(obs)
                 strayed = strayed + 1 if off_path(ik, action) else 0
                 stalled = step - last_gain > trigger.stall_s * layout.FPS
-                shoved = pushed(rest, objects(obs), push_m, trigger.lift_m)
+                shoved = pushed(rest, objects(obs), trigger.push_m, trigger.lift_m)
                 if stalled or shoved or strayed > trigger.stray_s * layout.FPS:
                     machine.press()
                     driver = Driver(env.station, style(expert_style), rng, start=obs["state"])

@@ -36,9 +36,6 @@ class SimTask(ABC):
     prompt: str
     time_limit_s: float
     category: str  #: the catalog's task category (catalog/migrations/0005_taxonomy.sql)
-    #: how far (m) an object may slide along the table under a policy before the DAgger expert takes over
-    #: (abc_core.dagger.sim); None: sliding is no sign of a failure in this task (sweeping, pouring)
-    push_m: float | None = None
 
     @abstractmethod
     def add_objects(self, spec: mujoco.MjSpec) -> None:

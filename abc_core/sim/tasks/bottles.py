@@ -35,7 +35,6 @@ class Bottles(SimTask):
     prompt = "throw the plastic bottles into the bin"
     time_limit_s = 120.0
     category = "pick-and-place"
-    push_m = 0.015  # the careful and fast experts' own grasps roll a bottle up to 0.9 cm
 
     def __init__(self, bottles: int = 6):
         if not 1 <= bottles <= 6:
