@@ -2,12 +2,12 @@
 
 Does a DAgger round improve a policy? It starts from a checkpoint of a `bench.learning` workspace (`--home`, the
 same DIR that run kept) that succeeds on part of the held-out seeds: by default the one of that run's scored
-checkpoints whose strict success is nearest 40 %. One round runs on this CPU, as `abc dagger` runs it: rollouts
-of the policy with the scripted expert taking over when it stalls, pushes the bottle or strays, recorded and
-prepared, then training from the checkpoint on the 80:10:10 mixture (the parent's own data as its run drew it, the
-intervention segments, the rest of the round). Printed: strict success and progress before and after over the
-same held-out seeds, with 95 % intervals (Wilson per checkpoint; a paired bootstrap over seeds for the change),
-the intervention ratio, and the round's wall time by stage, with the machine's load at start and end.
+checkpoints whose strict success is nearest 40 %. One round runs on this CPU, as `abc dagger` runs it: rollouts of
+the policy with the scripted expert taking over when it stalls or strays (or, with `--push-m`, pushes the bottle),
+recorded and prepared, then training from the checkpoint on the 80:10:10 mixture (the parent's own data as its run
+drew it, the intervention segments, the rest of the round). Printed: strict success and progress before and after
+over the same held-out seeds, with 95 % intervals (Wilson per checkpoint; a paired bootstrap over seeds for the
+change), the intervention ratio, and the round's wall time by stage, with the machine's load at start and end.
 `--control` also trains from the same checkpoint with the same settings on its own data alone (no rollouts) and
 scores it on the same seeds: the round's gain over that is what its rollouts taught, not its extra steps.
 """
@@ -74,11 +74,11 @@ def control(catalog, start: str, train) -> str:
     on, drawn as that run drew it, and nothing else; the last checkpoint. A rerun resumes the same run."""
     from prefect import flow
 
-    from abc_core.train import TrainJob
+    from tasks.dagger import trained_on
     from tasks.train import digest, parent_checkpoint, run_training
 
     parent = parent_checkpoint(start)
-    job = TrainJob.load(Path(catalog.run(catalog.checkpoint(start)["run_id"])["run_dir"]) / "job.json")
+    job = trained_on(catalog, start)
     data = {"train": [asdict(e) for e in job.train_episodes], "val": [asdict(e) for e in job.val_episodes]}
     run_id = f"control-{digest({'checkpoint': start, 'train': train.__dict__})}"
     trained = flow(name="dagger-control", validate_parameters=False)(run_training)

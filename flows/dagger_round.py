@@ -1,8 +1,8 @@
 """dagger-round: roll out the current policy with the scripted expert watching (unattended in sim: it takes
-over through a simulated passive leader when progress stalls, the policy pushes an object or strays), or take the
-rollouts an operator collected on a station (`abc robot dagger`), record every rollout, prepare the episodes,
-continue training from the current checkpoint on the 80:10:10 mixture (previous data, this round's intervention
-segments, the rest of the round), score both checkpoints in sim, record the round.
+over through a simulated passive leader when progress stalls, the policy strays, or, where asked, it pushes an
+object), or take the rollouts an operator collected on a station (`abc robot dagger`), record every rollout,
+prepare the episodes, continue training from the current checkpoint on the 80:10:10 mixture (previous data, this
+round's intervention segments, the rest of the round), score both checkpoints in sim, record the round.
 A rerun with the same parameters resumes: recorded rollouts, prepared episodes, training and scored trials
 are all kept."""
 
@@ -32,10 +32,9 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
     rollouts' first seed (default: round r takes DAgger block r, so that no round replays another's placements).
     `previous_where`, `previous_datasets`: the earlier data, as SQL (train split); by default the data the parent
     checkpoint was trained on, drawn as its run drew it. `stall_s`, `stray_s`, `push_m`: when the expert takes
-    over (abc_core.dagger.sim.TeleopTrigger; push_m None: never on a push). `train`: the
-    training settings (a partial dict is filled
-    from the DAgger recipe). `collected`: a folder of episodes collected on a station (`abc robot dagger`) that
-    the round trains from instead of its own sim rollouts."""
+    over (abc_core.dagger.sim.TeleopTrigger; push_m None: never on a push). `train`: the training settings (a
+    partial dict is filled from the DAgger recipe). `collected`: a folder of episodes collected on a station (`abc
+    robot dagger`) that the round trains from instead of its own sim rollouts."""
     plan = plan_round(checkpoint, task, episodes, seed, {"train": train.__dict__, "expert": expert,
                                                           "stall_s": stall_s, "stray_s": stray_s,
                                                           "push_m": push_m, "collected": collected})

@@ -120,6 +120,15 @@ def discarded_spans(folder: Path) -> list[list[int]]:
 
 
 @task(name="dagger-mixture", cache_policy=NONE)
+def trained_on(catalog: Catalog, checkpoint: str) -> TrainJob:
+    """The job of the run that saved `checkpoint`: what it was trained on, and how it drew it."""
+    job_file = Path(catalog.run(catalog.checkpoint(checkpoint)["run_id"])["run_dir"]) / "job.json"
+    if not job_file.is_file():
+        raise ValueError(f"{job_file}: the checkpoint's run left no job, so what it was trained on is unknown; "
+                         "name the earlier data with previous_where or previous_datasets")
+    return TrainJob.load(job_file)
+
+
 def mixture_parts(dataset: str, parent: str, previous_where: str | None, previous_datasets: list[str] | None) -> dict:
     """80:10:10 windows: the data the parent checkpoint was trained on, drawn as its run drew it (or the train
     split of an explicit selection), this round's intervention segments, the rest of the round."""
@@ -129,12 +138,7 @@ def mixture_parts(dataset: str, parent: str, previous_where: str | None, previou
         previous = [EpisodeRef(**r) for r in catalog.select_episodes(split="train", **chosen)]
         val, previous_mixture = catalog.select_episodes(split="val", **chosen), None
     else:
-        run = catalog.run(catalog.checkpoint(parent)["run_id"])
-        job_file = Path(run["run_dir"]) / "job.json"
-        if not job_file.is_file():
-            raise ValueError(f"{job_file}: the parent checkpoint's run left no job, so what it was trained on is "
-                             "unknown; name the earlier data with previous_where or previous_datasets")
-        job = TrainJob.load(job_file)
+        job = trained_on(catalog, parent)
         previous, val = job.train_episodes, [asdict(e) for e in job.val_episodes]
         previous_mixture = job.mixture or steps_by_part(previous)
     round_rows = catalog.select_episodes(datasets=[dataset])

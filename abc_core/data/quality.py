@@ -18,10 +18,11 @@ from abc_core.video.cache import CacheEpisode
 
 @dataclass(frozen=True)
 class Thresholds:
-    #: a camera's frame repeats the previous one where its mean absolute grey-level change (0-255) is below
-    #: `same_frame` and fewer than `same_frame_share` of its pixels changed by more than `changed_level`. A wrist
-    #: camera turning over the table changes every pixel a little; the fixed top camera's view of a moving arm
-    #: changes few pixels, by much (the mean alone called 92 % of the bottles demonstrations' top cameras frozen)
+    #: a camera's frame repeats the last one it showed that was not a repeat where its mean absolute grey-level change
+    #: (0-255) is below `same_frame` and fewer than `same_frame_share` of its pixels changed by more than
+    #: `changed_level`. A wrist camera turning over the table changes every pixel a little; the fixed top camera's view
+    #: of a moving arm changes few pixels, by much (the mean alone called 92 % of the bottles demonstrations' top
+    #: cameras frozen)
     same_frame: float = 0.5
     same_frame_share: float = 0.001
     changed_level: int = 8
