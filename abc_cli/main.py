@@ -323,8 +323,8 @@ def finetune(checkpoint: str = typer.Argument(..., help="catalog id of the paren
 def dagger(checkpoint: str | None = typer.Argument(None, help="where to start (default: the last round's result)"),
            task: str = typer.Option("bottles:bottles=1", "--task", "-t"),
            episodes: int = typer.Option(4, "--episodes", "-n"), eval_trials: int = typer.Option(4, "--eval-trials"),
-           stall_s: float = typer.Option(6.0, "--stall-s", help="the expert takes over after this long without "
-                                         "progress"),
+           stall_s: float | None = typer.Option(None, "--stall-s", help="the expert takes over after this long (s) "
+                                                "without progress; default: the task's own"),
            push_m: float | None = typer.Option(None, "--push-m", help="the expert takes over when the policy has "
                                                "pushed an object this far (m) along the table; default: never"),
            workers: int = typer.Option(2, "--workers", "-j", help="rollout and trial processes"),

@@ -13,6 +13,7 @@ from pathlib import Path
 from prefect import flow, get_run_logger
 
 from abc_core.sim import EVAL_SEED
+from abc_core.sim.tasks import make_task, parse_task
 from abc_core.train import DaggerConfig
 from abc_core.workspace import Workspace
 from flows.prepare_data import prepare_data
@@ -25,16 +26,19 @@ from tasks.train import parent_checkpoint, run_training
 def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1", episodes: int = 4,
                  seed: int | None = None, eval_trials: int = 4, eval_seconds: float | None = None,
                  previous_where: str | None = None, previous_datasets: list[str] | None = None,
-                 expert: str = "careful", stall_s: float = 6.0, stray_s: float = 0.5, push_m: float | None = None,
-                 prefix: int = 1, horizon: int = 8, image_size: int = 224, workers: int = 2,
-                 train: DaggerConfig = DaggerConfig(), collected: str | None = None) -> dict:
+                 expert: str = "careful", stall_s: float | None = None, stray_s: float = 0.5,
+                 push_m: float | None = None, prefix: int = 1, horizon: int = 8, image_size: int = 224,
+                 workers: int = 2, train: DaggerConfig = DaggerConfig(), collected: str | None = None) -> dict:
     """`checkpoint`: where the round starts (default: the newest round's result for this task). `seed`: the
     rollouts' first seed (default: round r takes DAgger block r, so that no round replays another's placements).
     `previous_where`, `previous_datasets`: the earlier data, as SQL (train split); by default the data the parent
     checkpoint was trained on, drawn as its run drew it. `stall_s`, `stray_s`, `push_m`: when the expert takes
-    over (abc_core.dagger.sim.TeleopTrigger; push_m None: never on a push). `train`: the training settings (a
-    partial dict is filled from the DAgger recipe). `collected`: a folder of episodes collected on a station (`abc
-    robot dagger`) that the round trains from instead of its own sim rollouts."""
+    over (abc_core.dagger.sim.TeleopTrigger; stall_s None: the task's own `stall_s`, push_m None: never on a
+    push). `train`: the training settings (a partial dict is filled from the DAgger recipe). `collected`: a folder
+    of episodes collected on a station (`abc robot dagger`) that the round trains from instead of its own sim
+    rollouts."""
+    name, options = parse_task(task)
+    stall_s = stall_s or make_task(name, **options).stall_s
     plan = plan_round(checkpoint, task, episodes, seed, {"train": train.__dict__, "expert": expert,
                                                           "stall_s": stall_s, "stray_s": stray_s,
                                                           "push_m": push_m, "collected": collected})

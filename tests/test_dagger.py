@@ -195,16 +195,17 @@ def test_one_tiny_round_updates_the_catalog_and_trains_a_child(workspace, tmp_pa
     assert {t["seed"] for t in catalog.rows("SELECT seed FROM trials")} == {EVAL_SEED}
 
 
-class Pusher:
-    """A policy that sweeps its closed gripper along the table through the bottle, then holds still."""
+class Scripted:
+    """A policy that plays a script (a generator of the Driver's steps, given the driver, bottle0's x and y, its
+    side and a downward grasp rotation across it), then holds still."""
 
     prefix = 1
 
-    def __init__(self, env):
-        self.env = env
+    def __init__(self, env, script):
+        self.env, self.script = env, script
 
     def reset(self) -> None:
-        from abc_core.sim.experts.base import BASE, Driver, pose, style
+        from abc_core.sim.experts.base import BASE, Driver, style
         from abc_core.sim.experts.bottles import side_of
 
         driver = Driver(self.env.station, style("careful"), np.random.default_rng(0))
@@ -213,20 +214,38 @@ class Pusher:
         side = side_of(y)
         down = driver.grasp_rotation(side, np.array([x, y, 0.01]), body.xmat.reshape(3, 3)[:, 2], BASE[side])
 
-        def sweep():
-            yield from driver.move("over", 1.0, {side: pose([x - 0.1, y, 0.1], down)}, {side: 0.0})
-            yield from driver.move("down", 0.5, {side: pose([x - 0.1, y, 0.01], down)})
-            yield from driver.move("push", 1.5, {side: pose([x + 0.1, y, 0.01], down)})
+        def play():
+            yield from self.script(driver, x, y, side, down)
             while True:
                 yield from driver.hold("still", 1.0)
 
-        self.steps = sweep()
+        self.steps = play()
 
     def act(self, observation: dict) -> np.ndarray:
         return next(self.steps)[0]
 
     def handoff(self, executed) -> None:
         pass
+
+
+def sweep(driver, x, y, side, down):
+    """Sweep the closed gripper along the table through the bottle."""
+    from abc_core.sim.experts.base import pose
+
+    yield from driver.move("over", 1.0, {side: pose([x - 0.1, y, 0.1], down)}, {side: 0.0})
+    yield from driver.move("down", 0.5, {side: pose([x - 0.1, y, 0.01], down)})
+    yield from driver.move("push", 1.5, {side: pose([x + 0.1, y, 0.01], down)})
+
+
+def pick_up(driver, x, y, side, down):
+    """Pick the bottle up and hold it over the table."""
+    from abc_core.sim.experts.base import pose
+    from abc_core.sim.experts.bottles import GRASP_Z
+
+    yield from driver.move("reach", 1.2, {side: pose([x, y, 0.1], down)}, {side: 1.0})
+    yield from driver.move("down", 0.7, {side: pose([x, y, GRASP_Z], down)})
+    yield from driver.move("close", 0.6, grip={side: 0.0})
+    yield from driver.move("up", 0.8, {side: pose([x, y, 0.2], down)})
 
 
 def test_the_expert_takes_over_as_soon_as_the_policy_pushes_the_bottle(tmp_path):
@@ -239,7 +258,7 @@ def test_the_expert_takes_over_as_soon_as_the_policy_pushes_the_bottle(tmp_path)
     env = make_env("bottles", 0, "fast", 64, bottles=1)
     trigger = TeleopTrigger(stall_s=6.0, push_m=0.015)
     try:
-        stats = dagger_rollout(env, Pusher(env), 0, tmp_path, "pushed", trigger=trigger)
+        stats = dagger_rollout(env, Scripted(env, sweep), 0, tmp_path, "pushed", trigger=trigger)
     finally:
         env.close()
     flags = np.load(stats.folder / "interventions.npy")
@@ -251,3 +270,57 @@ def test_the_expert_takes_over_as_soon_as_the_policy_pushes_the_bottle(tmp_path)
     assert pushed_at <= took_over <= pushed_at + 2 < trigger.stall_s * layout.FPS
     assert slid[took_over] < 2 * push_m  # the push had not gone far
     assert stats.interventions == 1 and stats.strict_success
+
+
+class Watched:
+    """The scripted expert itself as the policy, in one operator style."""
+
+    prefix = 1
+
+    def __init__(self, env, style_name: str, seed: int):
+        from abc_core.eval.sim import ExpertPolicy
+
+        self.expert = ExpertPolicy(env, style_name, seed)
+        self.reset, self.act = self.expert.reset, self.expert.act
+
+    def handoff(self, executed) -> None:
+        pass
+
+
+@pytest.mark.parametrize("style_name", ["careful", "sloppy"])
+def test_the_expert_never_takes_over_from_a_policy_that_does_as_it_does(tmp_path, style_name):
+    """The stall trigger waits longer than the task's experts do between two gains (the careful style takes about 7
+    s to its first bottle, the sloppy one longer when it fumbles), so a policy as good as they are is left alone."""
+    from abc_core.dagger.sim import dagger_rollout
+    from abc_core.eval.sim import make_env
+
+    seed = 4  # the sloppy operator fumbles this grasp once
+    env = make_env("bottles", seed, "fast", 32, bottles=1)
+    try:
+        stats = dagger_rollout(env, Watched(env, style_name, seed), seed, tmp_path, style_name)
+    finally:
+        env.close()
+    assert stats.strict_success and stats.interventions == 0
+
+
+def test_taking_over_from_a_hand_that_holds_the_bottle_up_the_expert_carries_it_to_the_bin(tmp_path):
+    """The expert finishes a pick the policy made: it carries the bottle on, instead of opening the hand to reach
+    for it again (which drops it back onto the table)."""
+    from abc_core.dagger.sim import TeleopTrigger, dagger_rollout
+    from abc_core.eval.sim import make_env
+    from abc_core.sim.experts.bottles import LIFTED
+    from abc_core.sim.tasks.bottles import BIN_CENTRE, BIN_INNER
+
+    env = make_env("bottles", 0, "fast", 32, bottles=1)
+    try:
+        stats = dagger_rollout(env, Scripted(env, pick_up), 0, tmp_path, "held", trigger=TeleopTrigger(stall_s=5.0))
+    finally:
+        env.close()
+    flags = np.load(stats.folder / "interventions.npy")
+    bottle = np.load(stats.folder / "environment_state.npy")[:, :3]
+    took_over = int(np.argmax(flags))
+    assert stats.interventions == 1 and stats.strict_success
+    assert bottle[took_over, 2] > LIFTED  # the policy held it up
+    after = bottle[took_over:]
+    over_bin = np.all(np.abs(after[:, :2] - BIN_CENTRE[:2]) < BIN_INNER, axis=1)
+    assert np.all((after[:, 2] > LIFTED) | over_bin)  # never back on the table

@@ -3,7 +3,8 @@ simulated passive leader arm whose poses go through the same delta + IK mapping 
 rollout is recorded, policy and intervention segments alike, with a per-step intervention flag.
 
 When the expert takes over (`TeleopTrigger`):
-- progress stalls: the rubric score has not risen for `stall_s` seconds of policy control,
+- progress stalls: the rubric score has not risen for `stall_s` seconds of policy control (by default the task's
+  own `SimTask.stall_s`, longer than its experts ever wait between two gains),
 - where asked (`push_m`), the policy pushes an object: one has slid more than `push_m` in the table's plane,
   without being lifted, since the policy took control or last raised the score. This takes over before the push
   has gone far, so the segment starts about where the object lay (a head that holds the objects' starting poses
@@ -38,7 +39,7 @@ PATH_BOX = ((0.05, 0.70), (CENTRE_Y - 0.55, CENTRE_Y + 0.55), (-0.005, 0.45))  #
 
 @dataclass(frozen=True)
 class TeleopTrigger:
-    stall_s: float = 6.0
+    stall_s: float | None = None  #: None: the task's `stall_s`
     stray_s: float = 0.5
     push_m: float | None = None  #: None: never on a push
     lift_m: float = 0.02  #: an object that rose this much is held, not pushed
@@ -93,12 +94,13 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
     info, label, recording = None, "", 0.0
     rest = objects(obs)  # where the objects lay when the policy took (back) control or last raised the score
     limit = round(env.task.time_limit_s * layout.FPS)
+    stall = (trigger.stall_s or env.task.stall_s) * layout.FPS
     with EpisodeRecorder(out, episode_id, env.task.name) as recorder:
         for step in range(limit):
             if machine.mode is Mode.POLICY:
                 action = runner.act(obs)
                 strayed = strayed + 1 if off_path(ik, action) else 0
-                stalled = step - last_gain > trigger.stall_s * layout.FPS
+                stalled = step - last_gain > stall
                 shoved = pushed(rest, objects(obs), trigger.push_m, trigger.lift_m)
                 if stalled or shoved or strayed > trigger.stray_s * layout.FPS:
                     machine.press()
