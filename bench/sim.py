@@ -8,7 +8,9 @@ Measured in one run and printed as tables, with the machine's load at start and 
 3. expert episodes/minute per task: physics only (what the success table costs), and recorded (rendered at the
    image size and encoded to the recorder format, one process, one episode per task);
 4. the experts' success table: strict success and mean progress per task and operator style over seeds
-   0..N-1 (bottles with 1 and with 6 bottles), run across all cores. `--success-only` measures only this
+   0..N-1 (bottles with 1 and with 6 bottles), run across all cores, and the longest any expert waited for the
+   score to rise beside the task's `stall_s` (how long a sim DAgger rollout waits before the expert takes over,
+   which must be longer). `--success-only` measures only this
    (`--json F` also writes it as {"mujoco": version, "rows": [{task, style, success, progress, seconds}]}), which
    is how `bench.physics` compares MuJoCo releases.
 """
@@ -32,6 +34,7 @@ from abc_core.sim.demos import DemoSpec, record_demo, run_expert
 from abc_core.sim.env import make_env
 from abc_core.sim.experts import EXPERTS, STYLES
 from abc_core.sim.station import HOME
+from abc_core.sim.tasks import make_task
 from bench.machine import machine_load
 
 VARIANTS = {"bottles": [{"bottles": 1}, {"bottles": 6}], "mugs": [{}], "dishrack": [{}], "chess": [{}, {"pieces": 8}],
@@ -71,15 +74,18 @@ def observation_rate(profile: str, image_size: int, seconds: float = 5.0) -> flo
     return rate
 
 
-def expert_trial(job: tuple[str, dict, str, int]) -> tuple[str, dict, str, int, bool, float, float, int]:
+def expert_trial(job: tuple[str, dict, str, int]) -> tuple[str, dict, str, int, bool, float, float, int, float]:
+    """One expert episode: ..., its CPU seconds, its steps, and its longest wait (s) for the score to rise."""
     task, options, style, seed = job
     env = make_env(task, render=False, **options)
     start = time.process_time()
-    info = None
+    info, best, gained_at, wait = None, 0, 0.0, 0.0
     for step in run_expert(env, style, seed):
         info = step[3]
+        if info.rubric.score > best:
+            best, wait, gained_at = info.rubric.score, max(wait, info.time_s - gained_at), info.time_s
     cpu = time.process_time() - start
-    return task, options, style, seed, info.rubric.strict_success, info.rubric.progress, cpu, info.step
+    return task, options, style, seed, info.rubric.strict_success, info.rubric.progress, cpu, info.step, wait
 
 
 def expert_success(seeds: int, tasks: list[str] | None = None) -> list[dict]:
@@ -99,6 +105,8 @@ def expert_success(seeds: int, tasks: list[str] | None = None) -> list[dict]:
                              "success": float(np.mean([t[4] for t in mine])),
                              "progress": float(np.mean([t[5] for t in mine])),
                              "seconds": float(np.mean([t[7] for t in mine]) / 30),
+                             "longest_wait_s": max(t[8] for t in mine),
+                             "stall_s": make_task(task, **options).stall_s,
                              "episodes_per_cpu_minute": len(mine) / (sum(t[6] for t in mine) / 60)})
     return rows
 
@@ -106,12 +114,14 @@ def expert_success(seeds: int, tasks: list[str] | None = None) -> list[dict]:
 def success_table(rows: list[dict], seeds: int) -> Table:
     table = Table(title=f"scripted experts on MuJoCo {mujoco.__version__}: strict success and mean progress over "
                         f"seeds 0..{seeds - 1}")
-    for column in ("task", *STYLES, "mean episode (s)"):
+    for column in ("task", *STYLES, "mean episode (s)", "longest wait for a gain (s)", "DAgger stall_s"):
         table.add_column(column)
     for task in dict.fromkeys(r["task"] for r in rows):
         mine = {r["style"]: r for r in rows if r["task"] == task}
         cells = [f"{mine[s]['success']:.0%} ({mine[s]['progress']:.0%})" for s in STYLES]
-        table.add_row(task, *cells, f"{np.mean([r['seconds'] for r in mine.values()]):.1f}")
+        table.add_row(task, *cells, f"{np.mean([r['seconds'] for r in mine.values()]):.1f}",
+                      f"{max(r['longest_wait_s'] for r in mine.values()):.1f}",
+                      f"{next(iter(mine.values()))['stall_s']:.0f}")
     return table
 
 

@@ -38,8 +38,8 @@ class SimTask(ABC):
     category: str  #: the catalog's task category (catalog/migrations/0005_taxonomy.sql)
     #: how long a sim DAgger rollout lets the policy go without raising the rubric score before the scripted
     #: expert takes over: longer than the experts' own longest wait between two gains, or the expert would take
-    #: over from a policy that is doing what it did
-    stall_s: float = 6.0
+    #: over from a policy that is doing what they do
+    stall_s: float
 
     @abstractmethod
     def add_objects(self, spec: mujoco.MjSpec) -> None:

@@ -34,8 +34,8 @@ class Bottles(SimTask):
     name = "bottles"
     prompt = "throw the plastic bottles into the bin"
     time_limit_s = 120.0
+    stall_s = 12.0  # 1.5 x the experts' longest wait for a gain, 7.7 s (bench.sim, 3 styles x 4 seeds)
     category = "pick-and-place"
-    stall_s = 12.0  # the experts' longest wait for a bottle to land was 7.7 s (3 styles x 4 seeds, 1 bottle)
 
     def __init__(self, bottles: int = 6):
         if not 1 <= bottles <= 6:

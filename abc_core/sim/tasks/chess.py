@@ -40,6 +40,7 @@ class Chess(SimTask):
     name = "chess"
     prompt = "set up the chess pieces on the board"
     time_limit_s = 180.0
+    stall_s = 31.0  # 1.5 x the experts' longest wait for a gain, 20.3 s (bench.sim, 3 styles x 4 seeds)
     category = "fine-pick-and-place"
 
     def __init__(self, pieces: int = 4):

@@ -48,6 +48,7 @@ class Dishrack(SimTask):
     name = "dishrack"
     prompt = "put the plates in the dish rack"
     time_limit_s = 180.0
+    stall_s = 117.0  # 1.5 x the experts' longest wait for a gain, 77.8 s (bench.sim, 3 styles x 4 seeds)
     category = "insertion-ejection"  # plates go into the rack's slots
 
     def __init__(self):

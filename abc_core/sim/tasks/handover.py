@@ -24,6 +24,7 @@ class Handover(SimTask):
     name = "handover"
     prompt = "hand the baton to the other arm and put it in the square"
     time_limit_s = 120.0
+    stall_s = 33.0  # 1.5 x the experts' longest wait for a gain, 21.5 s (bench.sim, 3 styles x 4 seeds)
     category = "pick-and-place"  # the paper's taxonomy files handovers under pick-and-place
 
     def __init__(self):

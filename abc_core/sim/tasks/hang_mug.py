@@ -42,6 +42,7 @@ class HangMug(SimTask):
     name = "hang_mug"
     prompt = "hang the mug on the mug rack"
     time_limit_s = 120.0
+    stall_s = 26.0  # 1.5 x the experts' longest wait for a gain, 16.7 s (bench.sim, 3 styles x 4 seeds)
     category = "insertion-ejection"  # a peg through a handle: put into a tight fit
 
     def __init__(self, mugs: int = 1):

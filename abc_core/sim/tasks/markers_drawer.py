@@ -39,6 +39,7 @@ def slot_bottom(drawer: str) -> float:
 class MarkersDrawer(SimTask):
     name = "markers_drawer"
     time_limit_s = 180.0
+    stall_s = 39.0  # 1.5 x the experts' longest wait for a gain, 25.7 s (bench.sim, 3 styles x 4 seeds)
     category = "pick-and-place"  # the taxonomy puts articulated tasks there
 
     def __init__(self, drawer: str = "top", markers: int = 2):

@@ -47,6 +47,7 @@ class Mugs(SimTask):
     name = "mugs"
     prompt = "turn the mugs right side up"
     time_limit_s = 120.0
+    stall_s = 43.0  # 1.5 x the experts' longest wait for a gain, 28.3 s (bench.sim, 3 styles x 4 seeds)
     category = "pick-and-place"
 
     def __init__(self, mugs: int = 2):

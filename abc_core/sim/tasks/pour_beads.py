@@ -27,6 +27,7 @@ class PourBeads(SimTask):
     name = "pour_beads"
     prompt = "pour the beads from the cup into the bowl"
     time_limit_s = 120.0
+    stall_s = 9.0  # 1.5 x the experts' longest wait for a gain, 5.5 s (bench.sim, 3 styles x 4 seeds)
     category = "tool-use"  # the cup is the tool that carries and pours
 
     def __init__(self):

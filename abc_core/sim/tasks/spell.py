@@ -70,6 +70,7 @@ def rectangles(pixels: np.ndarray) -> list[tuple[int, int, int, int]]:
 class Spell(SimTask):
     name = "spell"
     time_limit_s = 180.0
+    stall_s = 45.0  # 1.5 x the experts' longest wait for a gain, 29.9 s (bench.sim, 3 styles x 4 seeds)
     category = "sorting"  # blocks picked by their letter and put in order
 
     def __init__(self, word: str = "abc"):

@@ -23,6 +23,7 @@ class Sweep(SimTask):
     name = "sweep"
     prompt = "sweep the paper scraps into the marked area"
     time_limit_s = 120.0
+    stall_s = 36.0  # 1.5 x the experts' longest wait for a gain, 23.5 s (bench.sim, 3 styles x 4 seeds)
     category = "tool-use"  # the hand's edge is the broom
 
     def __init__(self, scraps: int = 4):
