@@ -361,8 +361,8 @@ def demo(episodes: int = typer.Option(40, "--episodes", help="expert demonstrati
          finetune_steps: int = typer.Option(100, "--finetune-steps"),
          dagger_episodes: int = typer.Option(2, "--dagger-episodes", help="rollouts in the DAgger round"),
          dagger_steps: int = typer.Option(60, "--dagger-steps", help="training steps of the DAgger round"),
-         trials: int = typer.Option(4, "--trials", help="sim trials per checkpoint"),
-         seconds: float = typer.Option(20.0, "--seconds", help="sim-time cap of a trial"),
+         trials: int = typer.Option(10, "--trials", help="sim trials per checkpoint"),
+         seconds: float = typer.Option(15.0, "--seconds", help="sim-time cap of a trial"),
          real_trials: int = typer.Option(5, "--real-trials", help="real-robot trials queued for the first policy"),
          workers: int = typer.Option(2, "--workers", "-j")) -> None:
     """The whole DAG on this machine: sim demonstrations → prepare-data → pretrain → sim-eval → real-eval queue →

@@ -24,7 +24,7 @@ DATASET = "sim-bottles1"
 
 @flow(name="demo")
 def demo(episodes: int = 40, pretrain_minutes: float = 12.0, pretrain_steps: int = 10_000, finetune_steps: int = 100,
-         dagger_episodes: int = 2, dagger_steps: int = 60, trials: int = 4, seconds: float = 20.0,
+         dagger_episodes: int = 2, dagger_steps: int = 60, trials: int = 10, seconds: float = 15.0,
          real_trials: int = 5, workers: int = 2) -> dict:
     """`pretrain_minutes`: the CPU time pretraining stops at (the tiny recipe, with a shorter vision stage: 750
     steps on 2000 placement renders), unless it reaches `pretrain_steps` first; `seconds`: the sim-time cap of an
