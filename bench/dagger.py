@@ -154,7 +154,8 @@ def main() -> None:
     console.print(table)
     for what, base in comparisons:
         mean, interval = paired_change(base, after)
-        verdict = "an improvement beyond its interval" if interval.low > 0 else "not beyond its interval"
+        verdict = ("an improvement beyond its interval" if interval.low > 0 else
+                   "a loss beyond its interval" if interval.high < 0 else "not beyond its interval")
         console.print(f"{what}: {mean:+.0%} [95% CI {interval.low:+.0%} to {interval.high:+.0%}, paired over "
                       f"seeds]: {verdict}")
     console.print(f"intervention ratio {row['intervention_ratio']:.0%} of {row['steps']} rollout steps; round "
