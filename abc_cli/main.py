@@ -327,6 +327,9 @@ def dagger(checkpoint: str | None = typer.Argument(None, help="where to start (d
                                                 "without progress; default: the task's own"),
            push_m: float | None = typer.Option(None, "--push-m", help="the expert takes over when the policy has "
                                                "pushed an object this far (m) along the table; default: never"),
+           miss_s: float | None = typer.Option(None, "--miss-s", help="the expert takes over when a hand the policy "
+                                               "closed still holds nothing this long (s) after; default: the task's "
+                                               "own, 0: never"),
            workers: int = typer.Option(2, "--workers", "-j", help="rollout and trial processes"),
            collected: Path | None = typer.Option(None, "--collected", help="episodes collected on a station "
                                                  "(abc robot dagger) to train from, instead of sim rollouts"),
@@ -338,7 +341,7 @@ def dagger(checkpoint: str | None = typer.Argument(None, help="where to start (d
 
     try:
         row = dagger_round(checkpoint, task, episodes, eval_trials=eval_trials, stall_s=stall_s,
-                           push_m=push_m, workers=workers, train=train,
+                           push_m=push_m, miss_s=miss_s, workers=workers, train=train,
                            collected=str(collected) if collected else None)
     except (KeyError, ValueError) as e:
         fail(str(e).strip("'\""))

@@ -108,6 +108,8 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=1e-4)
     parser.add_argument("--push-m", type=float, default=None, help="the expert takes over when the policy has "
                         "pushed the bottle this far (m) along the table (default: never)")
+    parser.add_argument("--miss-s", type=float, default=None, help="the expert takes over when a hand the policy "
+                        "closed still holds nothing this long (s) after (default: bottles' 1 s; 0: never)")
     parser.add_argument("--workers", type=int, default=2, help="sim processes for rollouts and evaluation")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads of the round's training (default: the cores this process may use)")
@@ -130,7 +132,7 @@ def main() -> None:
     train = DaggerConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=20,
                          threads=args.threads)
     row = dagger_round(start, spec, episodes=args.episodes, eval_trials=args.trials, eval_seconds=seconds,
-                       push_m=args.push_m, workers=args.workers, train=train)
+                       push_m=args.push_m, miss_s=args.miss_s, workers=args.workers, train=train)
     rows = {start: trial_results(catalog, start, spec, EVAL_SEED, args.trials),
             row["new_checkpoint"]: trial_results(catalog, row["new_checkpoint"], spec, EVAL_SEED, args.trials)}
     before, after = rows[start], rows[row["new_checkpoint"]]

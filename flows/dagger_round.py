@@ -27,24 +27,27 @@ def dagger_round(checkpoint: str | None = None, task: str = "bottles:bottles=1",
                  seed: int | None = None, eval_trials: int = 4, eval_seconds: float | None = None,
                  previous_where: str | None = None, previous_datasets: list[str] | None = None,
                  expert: str = "careful", stall_s: float | None = None, stray_s: float = 0.5,
-                 push_m: float | None = None, prefix: int = 1, horizon: int = 8, image_size: int = 224,
-                 workers: int = 2, train: DaggerConfig = DaggerConfig(), collected: str | None = None) -> dict:
-    """`checkpoint`: where the round starts (default: the newest round's result for this task). `seed`: the
-    rollouts' first seed (default: round r takes DAgger block r, so that no round replays another's placements).
+                 push_m: float | None = None, miss_s: float | None = None, prefix: int = 1, horizon: int = 8,
+                 image_size: int = 224, workers: int = 2, train: DaggerConfig = DaggerConfig(),
+                 collected: str | None = None) -> dict:
+    """`checkpoint`: where the round starts (default: the newest round's result for this task). `seed`: the rollouts'
+    first seed (default: round r takes DAgger block r, so that no round replays another's placements).
     `previous_where`, `previous_datasets`: the earlier data, as SQL (train split); by default the data the parent
-    checkpoint was trained on, drawn as its run drew it. `stall_s`, `stray_s`, `push_m`: when the expert takes
-    over (abc_core.dagger.sim.TeleopTrigger; stall_s None: the task's own `stall_s`, push_m None: never on a
-    push). `train`: the training settings (a partial dict is filled from the DAgger recipe). `collected`: a folder
-    of episodes collected on a station (`abc robot dagger`) that the round trains from instead of its own sim
-    rollouts."""
+    checkpoint was trained on, drawn as its run drew it. `stall_s`, `stray_s`, `push_m`, `miss_s`: when the
+    expert takes over (abc_core.dagger.sim.TeleopTrigger; stall_s and miss_s None: the task's own, push_m
+    None and miss_s 0: never on a push or a missed grasp). `train`: the training settings (a partial dict is filled
+    from the DAgger recipe). `collected`: a folder of episodes collected on a station (`abc robot dagger`) that
+    the round trains from instead of its own sim rollouts."""
     name, options = parse_task(task)
-    stall_s = stall_s or make_task(name, **options).stall_s
+    sim_task = make_task(name, **options)
+    stall_s, miss_s = stall_s or sim_task.stall_s, sim_task.miss_s if miss_s is None else miss_s
     plan = plan_round(checkpoint, task, episodes, seed, {"train": train.__dict__, "expert": expert,
                                                           "stall_s": stall_s, "stray_s": stray_s,
-                                                          "push_m": push_m, "collected": collected})
+                                                          "push_m": push_m, "miss_s": miss_s,
+                                                          "collected": collected})
     parent = parent_checkpoint(plan["checkpoint"])
     runner = {"prefix": prefix, "horizon": horizon, "expert": expert, "stall_s": stall_s, "stray_s": stray_s,
-              "push_m": push_m, "max_seconds": eval_seconds}
+              "push_m": push_m, "miss_s": miss_s, "max_seconds": eval_seconds}
     evaluation = dict(tasks=[task], trials=eval_trials, seed=EVAL_SEED, videos=1, runner=runner, workers=workers)
     out = Workspace.from_env().create().data_dir / "dagger" / plan["round_id"]
     clock = Stopwatch()

@@ -81,7 +81,8 @@ def rollout(checkpoint_path: str, task_spec: str, seed: int, out: str, episode_i
         policy = ChunkingPolicy(loaded.policy, loaded.norm, env.task.prompt, prefix=runner["prefix"],
                                 horizon=runner["horizon"], seed=seed)
         stats = dagger_rollout(env, policy, seed, Path(out), episode_id, runner["expert"],
-                               TeleopTrigger(runner["stall_s"], runner["stray_s"], runner["push_m"]))
+                               TeleopTrigger(runner["stall_s"], runner["stray_s"], runner["push_m"],
+                                             miss_s=runner["miss_s"]))
     finally:
         env.close()
     return {"episode_id": episode_id, "steps": stats.steps, "intervention_steps": stats.intervention_steps,

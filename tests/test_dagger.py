@@ -237,6 +237,17 @@ def sweep(driver, x, y, side, down):
     yield from driver.move("push", 1.5, {side: pose([x + 0.1, y, 0.01], down)})
 
 
+def close_beside(driver, x, y, side, down):
+    """Close the hand on the table 6 cm beside the bottle, then lift it."""
+    from abc_core.sim.experts.base import pose
+    from abc_core.sim.experts.bottles import GRASP_Z
+
+    yield from driver.move("reach", 1.2, {side: pose([x, y + 0.06, 0.1], down)}, {side: 1.0})
+    yield from driver.move("down", 0.7, {side: pose([x, y + 0.06, GRASP_Z], down)})
+    yield from driver.move("close", 0.6, grip={side: 0.0})
+    yield from driver.move("up", 0.8, {side: pose([x, y + 0.06, 0.2], down)})
+
+
 def pick_up(driver, x, y, side, down):
     """Pick the bottle up and hold it over the table."""
     from abc_core.sim.experts.base import pose
@@ -256,7 +267,7 @@ def test_the_expert_takes_over_as_soon_as_the_policy_pushes_the_bottle(tmp_path)
     from abc_core.eval.sim import make_env
 
     env = make_env("bottles", 0, "fast", 64, bottles=1)
-    trigger = TeleopTrigger(stall_s=6.0, push_m=0.015)
+    trigger = TeleopTrigger(stall_s=6.0, push_m=0.015, miss_s=0)  # its hand is shut from the start
     try:
         stats = dagger_rollout(env, Scripted(env, sweep), 0, tmp_path, "pushed", trigger=trigger)
     finally:
@@ -290,14 +301,16 @@ class Watched:
 @pytest.mark.parametrize("style_name", ["careful", "sloppy"])
 def test_the_expert_never_takes_over_from_a_policy_that_does_as_it_does(tmp_path, style_name):
     """The stall trigger waits longer than the task's experts do between two gains (the careful style takes about 7
-    s to its first bottle, the sloppy one longer when it fumbles), so a policy as good as they are is left alone."""
-    from abc_core.dagger.sim import dagger_rollout
+    s to its first bottle, the sloppy one longer when it fumbles), so a policy as good as they are is left alone;
+    nor does the missed-grasp trigger take a fumble that opens again at once for a miss."""
+    from abc_core.dagger.sim import TeleopTrigger, dagger_rollout
     from abc_core.eval.sim import make_env
 
     seed = 4  # the sloppy operator fumbles this grasp once
     env = make_env("bottles", seed, "fast", 32, bottles=1)
     try:
-        stats = dagger_rollout(env, Watched(env, style_name, seed), seed, tmp_path, style_name)
+        stats = dagger_rollout(env, Watched(env, style_name, seed), seed, tmp_path, style_name,
+                               trigger=TeleopTrigger(miss_s=1.0))
     finally:
         env.close()
     assert stats.strict_success and stats.interventions == 0
@@ -324,3 +337,23 @@ def test_taking_over_from_a_hand_that_holds_the_bottle_up_the_expert_carries_it_
     after = bottle[took_over:]
     over_bin = np.all(np.abs(after[:, :2] - BIN_CENTRE[:2]) < BIN_INNER, axis=1)
     assert np.all((after[:, 2] > LIFTED) | over_bin)  # never back on the table
+
+
+def test_the_expert_takes_over_a_second_after_the_policy_closes_a_hand_on_nothing(tmp_path):
+    """The missed-grasp trigger: a hand the policy shut that still holds nothing 1 s later hands control to the
+    expert then, long before the 12 s stall would; the expert then gets the bottle in."""
+    from abc_core import layout
+    from abc_core.dagger.sim import TeleopTrigger, dagger_rollout
+    from abc_core.eval.sim import make_env
+
+    env = make_env("bottles", 0, "fast", 32, bottles=1)
+    try:
+        stats = dagger_rollout(env, Scripted(env, close_beside), 0, tmp_path, "missed",
+                               trigger=TeleopTrigger(miss_s=1.0))
+    finally:
+        env.close()
+    flags = np.load(stats.folder / "interventions.npy")
+    grip = np.load(stats.folder / "actions.npy")[:, list(layout.GRIPPER_INDICES)].min(axis=1)
+    shut, took_over = int(np.argmax(grip < 0.2)), int(np.argmax(flags))
+    assert stats.interventions == 1 and stats.strict_success
+    assert shut + layout.FPS <= took_over <= shut + layout.FPS + 1

@@ -5,6 +5,10 @@ rollout is recorded, policy and intervention segments alike, with a per-step int
 When the expert takes over (`TeleopTrigger`):
 - progress stalls: the rubric score has not risen for `stall_s` seconds of policy control (by default the task's
   own `SimTask.stall_s`, longer than its experts ever wait between two gains),
+- the policy misses a grasp, on tasks that set `SimTask.miss_s` (bottles: 1 s): a hand it closed holds nothing
+  `miss_s` seconds later, still closed (a fumble opened again sooner is left alone). On bottles, from the 35 %
+  checkpoint, a round taking over on a miss at 1 s scored 55 %, one on the stall alone 38 %, and training without
+  rollouts 57 % (README),
 - where asked (`push_m`), the policy pushes an object: one has slid more than `push_m` in the table's plane,
   without being lifted, since the policy took control or last raised the score. This takes over before the push
   has gone far, so the segment starts about where the object lay (a head that holds the objects' starting poses
@@ -21,6 +25,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from abc_core import layout
@@ -33,6 +38,7 @@ from abc_core.sim.env import SimEnv
 from abc_core.sim.experts import STYLES, Driver, expert_for, style
 from abc_core.sim.ik import BimanualIK
 from abc_core.sim.station import CENTRE_Y, SIDES
+from abc_core.sim.tasks.base import touching_pads
 
 PATH_BOX = ((0.05, 0.70), (CENTRE_Y - 0.55, CENTRE_Y + 0.55), (-0.005, 0.45))  # x, y, z bounds of the tool points
 
@@ -43,6 +49,7 @@ class TeleopTrigger:
     stray_s: float = 0.5
     push_m: float | None = None  #: None: never on a push
     lift_m: float = 0.02  #: an object that rose this much is held, not pushed
+    miss_s: float | None = None  #: None: the task's `miss_s`; 0: never on a missed grasp
 
 
 def objects(observation: dict) -> np.ndarray:
@@ -56,6 +63,33 @@ def pushed(rest: np.ndarray, now: np.ndarray, push_m: float | None, lift_m: floa
         return False
     slid = np.linalg.norm(now[:, :2] - rest[:, :2], axis=1) > push_m
     return bool(np.any(slid & (now[:, 2] - rest[:, 2] < lift_m)))
+
+
+class MissedGrasp:
+    """Watches the policy's gripper commands for a grasp that closed on nothing: a hand commanded shut (< 0.2) that,
+    `miss_s` later and not opened again (>= 0.5) in between, has no free object between its pads."""
+
+    def __init__(self, station, miss_s: float | None):
+        model = station.model
+        self.station = station
+        self.bodies = [model.body(model.jnt_bodyid[j]).name
+                       for j in np.flatnonzero(model.jnt_type == mujoco.mjtJoint.mjJNT_FREE)]
+        self.wait = round(miss_s * layout.FPS) if miss_s else None
+        self.closed_at: dict[str, int] = {}
+
+    def __call__(self, step: int, action: np.ndarray, before: np.ndarray) -> bool:
+        """Has a grasp been missed, given the command at `step` and the one executed before it?"""
+        if self.wait is None:
+            return False
+        missed = False
+        for side, i in zip(SIDES, layout.GRIPPER_INDICES, strict=True):
+            if action[i] < 0.2 <= before[i]:
+                self.closed_at[side] = step
+            elif action[i] >= 0.5:
+                self.closed_at.pop(side, None)
+            if self.closed_at.get(side) == step - self.wait:
+                missed = missed or not any(touching_pads(self.station, b, (side,)) for b in self.bodies)
+        return missed
 
 
 @dataclass
@@ -95,6 +129,8 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
     rest = objects(obs)  # where the objects lay when the policy took (back) control or last raised the score
     limit = round(env.task.time_limit_s * layout.FPS)
     stall = (trigger.stall_s or env.task.stall_s) * layout.FPS
+    miss_s = env.task.miss_s if trigger.miss_s is None else trigger.miss_s
+    missed, executed = MissedGrasp(env.station, miss_s), obs["state"]
     with EpisodeRecorder(out, episode_id, env.task.name) as recorder:
         for step in range(limit):
             if machine.mode is Mode.POLICY:
@@ -102,7 +138,8 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
                 strayed = strayed + 1 if off_path(ik, action) else 0
                 stalled = step - last_gain > stall
                 shoved = pushed(rest, objects(obs), trigger.push_m, trigger.lift_m)
-                if stalled or shoved or strayed > trigger.stray_s * layout.FPS:
+                if missed(step, action, executed) or stalled or shoved or strayed > trigger.stray_s * layout.FPS:
+                    missed.closed_at.clear()
                     machine.press()
                     driver = Driver(env.station, style(expert_style), rng, start=obs["state"])
                     expert = expert_for(env.task.name)(env.task, driver)
@@ -119,7 +156,7 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
                     runner.handoff(machine.press().prefix)
                     last_gain, label, rest = step, "", objects(obs)
                     action = runner.act(obs)
-            teleop = machine.executed(action)
+            teleop, executed = machine.executed(action), action.copy()
             t0 = time.perf_counter()
             recorder.add(obs["images"], obs["state"], action, teleop, obs["environment_state"])
             recording += time.perf_counter() - t0

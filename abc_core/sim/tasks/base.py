@@ -40,6 +40,9 @@ class SimTask(ABC):
     #: expert takes over: longer than the experts' own longest wait between two gains, or the expert would take
     #: over from a policy that is doing what they do
     stall_s: float
+    #: where every grasp is of a free object, a sim DAgger rollout's expert takes over when a hand the policy closed
+    #: still holds none this long (s) after; None where a hand closes on other things (a handle, a fixed part)
+    miss_s: float | None = None
 
     @abstractmethod
     def add_objects(self, spec: mujoco.MjSpec) -> None:

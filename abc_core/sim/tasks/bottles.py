@@ -35,6 +35,7 @@ class Bottles(SimTask):
     prompt = "throw the plastic bottles into the bin"
     time_limit_s = 120.0
     stall_s = 12.0  # 1.5 x the experts' longest wait for a gain, 7.7 s (bench.sim, 3 styles x 4 seeds)
+    miss_s = 1.0
     category = "pick-and-place"
 
     def __init__(self, bottles: int = 6):
