@@ -141,9 +141,10 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
                 if missed(step, action, executed) or stalled or shoved or strayed > trigger.stray_s * layout.FPS:
                     missed.closed_at.clear()
                     machine.press()
-                    driver = Driver(env.station, style(expert_style), rng, start=obs["state"])
+                    # the expert goes on from the command the arms were following, not from where they lag behind it
+                    driver = Driver(env.station, style(expert_style), rng, start=executed)
                     expert = expert_for(env.task.name)(env.task, driver)
-                    mapping.start(leader.grab(obs["state"]), obs["state"])
+                    mapping.start(leader.grab(executed), executed)
                     scored_at_takeover, raised, strayed = best, False, 0
             if machine.mode is Mode.TELEOP:
                 planned = next(expert, None)
