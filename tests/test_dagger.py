@@ -353,12 +353,7 @@ def test_the_expert_takes_over_a_second_after_the_policy_closes_a_hand_on_nothin
     finally:
         env.close()
     flags = np.load(stats.folder / "interventions.npy")
-    actions = np.load(stats.folder / "actions.npy")
-    grip = actions[:, list(layout.GRIPPER_INDICES)].min(axis=1)
+    grip = np.load(stats.folder / "actions.npy")[:, list(layout.GRIPPER_INDICES)].min(axis=1)
     shut, took_over = int(np.argmax(grip < 0.2)), int(np.argmax(flags))
     assert stats.interventions == 1 and stats.strict_success
     assert shut + layout.FPS <= took_over <= shut + layout.FPS + 1
-    # the expert's commands go on from the policy's last one, not from the joints lagging behind it
-    arms = np.r_[layout.LEFT_ARM, layout.RIGHT_ARM]
-    step = np.abs(np.diff(actions[:, arms], axis=0)).max(axis=1)
-    assert step[took_over - 1] <= step[:took_over - 1].max()

@@ -141,10 +141,9 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
                 if missed(step, action, executed) or stalled or shoved or strayed > trigger.stray_s * layout.FPS:
                     missed.closed_at.clear()
                     machine.press()
-                    # the expert goes on from the command the arms were following, not from where they lag behind it
-                    driver = Driver(env.station, style(expert_style), rng, start=executed)
+                    driver = Driver(env.station, style(expert_style), rng, start=obs["state"])
                     expert = expert_for(env.task.name)(env.task, driver)
-                    mapping.start(leader.grab(executed), executed)
+                    mapping.start(leader.grab(obs["state"]), obs["state"])
                     scored_at_takeover, raised, strayed = best, False, 0
             if machine.mode is Mode.TELEOP:
                 planned = next(expert, None)

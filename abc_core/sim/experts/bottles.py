@@ -45,7 +45,7 @@ def finish_picks(task: Bottles, driver: Driver) -> Iterator[Step]:
                 and station.data.body(f"bottle{i}").xpos[2] > LIFTED and touching_pads(station, f"bottle{i}", (side,))]
         if held and driver.command[GRIP[side]] < 0.5:
             tool = driver.tool(side)
-            # squeeze on: the policy's last command may have eased the grip
+            # the driver starts from the hand's measured opening, which barely squeezes: close it again
             yield from driver.move("lift", 0.5, {side: pose([*tool.translation()[:2], 0.18], tool.rotation())},
                                    {side: 0.0})
             yield from into_bin(driver, side, tool.rotation())
