@@ -36,6 +36,7 @@ from abc_core.formats.recorder import EpisodeRecorder
 from abc_core.sim.demos import segments
 from abc_core.sim.env import SimEnv
 from abc_core.sim.experts import STYLES, Driver, expert_for, style
+from abc_core.sim.experts.base import GRIP
 from abc_core.sim.ik import BimanualIK
 from abc_core.sim.station import CENTRE_Y, SIDES
 from abc_core.sim.tasks.base import touching_pads
@@ -82,7 +83,7 @@ class MissedGrasp:
         if self.wait is None:
             return False
         missed = False
-        for side, i in zip(SIDES, layout.GRIPPER_INDICES, strict=True):
+        for side, i in GRIP.items():
             if action[i] < 0.2 <= before[i]:
                 self.closed_at[side] = step
             elif action[i] >= 0.5:
@@ -90,6 +91,10 @@ class MissedGrasp:
             if self.closed_at.get(side) == step - self.wait:
                 missed = missed or not any(touching_pads(self.station, b, (side,)) for b in self.bodies)
         return missed
+
+    def reset(self) -> None:
+        """The expert took over: no grasp of the policy's is pending."""
+        self.closed_at.clear()
 
 
 @dataclass
@@ -139,7 +144,7 @@ def dagger_rollout(env: SimEnv, runner: ChunkingPolicy, seed: int, out: Path, ep
                 stalled = step - last_gain > stall
                 shoved = pushed(rest, objects(obs), trigger.push_m, trigger.lift_m)
                 if missed(step, action, executed) or stalled or shoved or strayed > trigger.stray_s * layout.FPS:
-                    missed.closed_at.clear()
+                    missed.reset()
                     machine.press()
                     driver = Driver(env.station, style(expert_style), rng, start=obs["state"])
                     expert = expert_for(env.task.name)(env.task, driver)
