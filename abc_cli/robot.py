@@ -4,13 +4,13 @@ a station."""
 from __future__ import annotations
 
 import logging
-import os
 from datetime import datetime
 from pathlib import Path
 
 import typer
 
 from abc_cli.output import console, fail, print_table
+from abc_core.cores import free_cores
 from abc_core.sim import STATION_BLOCK, STATION_SEED
 from abc_core.workspace import Workspace
 
@@ -44,7 +44,7 @@ def serve_policy(checkpoint: str = typer.Argument(..., help="a checkpoint id of 
                  compile_: bool = typer.Option(False, "--compile", help="torch.compile the action head (fullgraph)"),
                  steps: int = typer.Option(10, "--steps", help="Euler steps per chunk"),
                  threads: int | None = typer.Option(None, "--threads", help="torch threads (default: the cores "
-                                                    "this process may run on)")) -> None:
+                                                    "this process may run on that others leave free)")) -> None:
     """Serve a checkpoint over openpi's websocket protocol (msgpack-numpy; metadata on connect, /healthz)."""
     import torch
 
@@ -55,7 +55,7 @@ def serve_policy(checkpoint: str = typer.Argument(..., help="a checkpoint id of 
     stderr = logging.StreamHandler()
     stderr.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     requests.addHandler(stderr)
-    torch.set_num_threads(threads or len(os.sched_getaffinity(0)))
+    torch.set_num_threads(threads or free_cores())
     folder = checkpoint_folder(checkpoint)
     served = ServedPolicy(folder, prompt=prompt, steps=steps, device=device, compile=compile_)
     server = PolicyServer(served, host, port, api_key)

@@ -8,8 +8,9 @@ Two ways underneath, and why:
 - Sim trials and DAgger rollouts run a plain function in fresh `forkserver` processes (`processes=True`). A
   renderer's GL context and a torch policy must not be inherited from a parent that holds them, and a Prefect
   process-pool worker would start a temporary Prefect server of its own per process (each locking its SQLite
-  file). Each worker's torch takes its share of the cores: oversubscribed OpenMP threads spin against each other
-  and against the renderer (a tiny policy's step went from milliseconds to seconds)."""
+  file). Each worker's torch takes its share of the cores the machine's other work leaves free
+  (`abc_core.cores`): oversubscribed OpenMP threads spin against each other and against the renderer (a tiny
+  policy's step went from milliseconds to seconds)."""
 
 from __future__ import annotations
 
@@ -21,6 +22,8 @@ from prefect.artifacts import create_progress_artifact, update_progress_artifact
 from prefect.futures import as_completed as futures_completed
 from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
 from tqdm import tqdm
+
+from abc_core.cores import thread_share
 
 RUNNERS = ("threads", "processes", "dask")
 
@@ -73,7 +76,7 @@ def _run(function, jobs, workers, processes):
             yield index[id(future)], future.result()
         return
     workers = max(1, min(workers, len(jobs)))
-    threads = max(1, multiprocessing.cpu_count() // workers)
+    threads = thread_share(workers)
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver"),
                              initializer=_share_cores, initargs=(threads,)) as pool:
         futures = {pool.submit(function, *job): i for i, job in enumerate(jobs)}

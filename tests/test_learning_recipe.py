@@ -1,9 +1,12 @@
-"""What the training recipe does on a CPU: each rank takes its share of the cores, a vision encoder from random
+"""What the training recipe does on a CPU: each rank takes its share of the free cores, a vision encoder from random
 weights learns at the full LR, a CPU with AMX runs a ResNet's convolutions in bf16, augmentation changes from
 epoch to epoch, a dimension that never moves cannot blow up normalization, and a chunk ends with its window."""
 
 import json
 import os
+import subprocess
+import sys
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -11,7 +14,7 @@ import pytest
 import torch
 from test_train import MICRO, cache, job  # noqa: F401 - cache is a fixture
 
-from abc_core import layout
+from abc_core import cores, layout
 from abc_core.data.augment import AugmentConfig
 from abc_core.data.dataset import ChunkDataset, DataConfig
 from abc_core.data.norm import STD_FLOOR, NormStats, Stats
@@ -19,6 +22,7 @@ from abc_core.models.policy import build_policy
 from abc_core.models.resnet import ResNetConfig
 from abc_core.train import TrainConfig, train
 from abc_core.train.loop import augmentation, param_groups, training_threads
+from tasks.fanout import _run
 
 CORES = len(os.sched_getaffinity(0))
 
@@ -47,6 +51,7 @@ class ThreadWatch:
 
 
 def test_a_rank_trains_with_its_share_of_the_cores_and_gives_the_threads_back(tmp_path, cache, monkeypatch):  # noqa: F811
+    monkeypatch.setattr(cores, "busy_cores", lambda: 0.0)  # an idle machine
     assert training_threads(TrainConfig()) == CORES
     assert training_threads(TrainConfig(loader_workers=1)) == max(1, CORES - 1)
     assert training_threads(TrainConfig(threads=3)) == 3
@@ -60,6 +65,23 @@ def test_a_rank_trains_with_its_share_of_the_cores_and_gives_the_threads_back(tm
     assert watch.threads == {1} and summary["applied"]["threads"] == 1
     assert watch.config["applied"]["threads"] == 1  # recorded with the run
     assert torch.get_num_threads() == CORES + 3  # the process has its own setting back
+
+
+@pytest.mark.skipif(CORES < 2, reason="one core: nothing to share")
+def test_beside_busy_processes_a_training_and_a_sim_worker_take_only_the_free_cores():
+    """Every core but one kept busy by other processes: a training and a sim worker (sim-eval's, DAgger's
+    rollouts') get one thread each, not all the cores, which ran a rollout 14x slower here."""
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(CORES - 1)]
+    try:
+        time.sleep(0.5)
+        assert cores.busy_cores() > CORES - 1.5
+        assert cores.free_cores() == 1
+        assert training_threads(TrainConfig()) == 1
+        assert [threads for _, threads in _run(torch.get_num_threads, [()], workers=1, processes=True)] == [1]
+    finally:
+        for p in busy:
+            p.kill()
+            p.wait()
 
 
 def test_the_vision_lr_scale_follows_where_the_encoder_starts():

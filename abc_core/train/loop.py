@@ -31,6 +31,7 @@ from torch.optim.swa_utils import AveragedModel
 from torch.utils.data import ConcatDataset, DataLoader, Sampler
 from tqdm import tqdm
 
+from abc_core.cores import free_cores
 from abc_core.data.augment import AugmentConfig
 from abc_core.data.dataset import ChunkDataset, DataConfig, EpisodeRef, environment_stats
 from abc_core.data.labels import label_vocabulary
@@ -123,13 +124,14 @@ def distributed() -> tuple[int, int, int]:
 
 
 def training_threads(cfg: TrainConfig) -> int:
-    """Torch threads of one rank: as set, else its share of the cores this process may run on (torchrun's local
-    ranks split them), less one per DataLoader worker. Oversubscribed threads spin against each other: two
-    processes of 2 threads each on 2 cores ran 20-25x slower than with 1 thread each."""
+    """Torch threads of one rank: as set, else its share of the cores, less one per DataLoader worker (see
+    `abc_core.cores`). A process alone takes the cores the machine's other work leaves free; torchrun's local
+    ranks, which start together and would count each other as that work, split the cores they may run on."""
     if cfg.threads:
         return cfg.threads
     ranks_here = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
-    return max(1, len(os.sched_getaffinity(0)) // ranks_here - cfg.loader_workers)
+    cores = free_cores() if ranks_here == 1 else len(os.sched_getaffinity(0))
+    return max(1, cores // ranks_here - cfg.loader_workers)
 
 
 def ema_average(decay: float):
