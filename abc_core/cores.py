@@ -1,8 +1,9 @@
 """Torch threads from the cores a process owns: its share of those the machine's other work leaves free.
 
 Oversubscribed threads spin against each other. On a 2-core machine, two processes of 2 threads each trained
-20-25x slower than with 1 thread each, and a DAgger rollout worker given both cores beside a job that kept both
-busy took 145 s a rollout instead of about 10 s. So a process counts what else is running before it picks."""
+20-25x slower than with 1 thread each; beside a job that kept both cores busy, one DAgger rollout worker given
+both finished a rollout every 145 s, two workers of one thread each one every 8 s. So a process counts what else
+is running before it picks."""
 
 from __future__ import annotations
 
