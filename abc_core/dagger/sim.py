@@ -7,8 +7,8 @@ When the expert takes over (`TeleopTrigger`):
   own `SimTask.stall_s`, longer than its experts ever wait between two gains),
 - the policy misses a grasp, on tasks that set `SimTask.miss_s` (bottles: 1 s): a hand it closed holds nothing
   `miss_s` seconds later, still closed (a fumble opened again sooner is left alone). On bottles, from the 35 %
-  checkpoint, a round taking over on a miss at 1 s scored 55 %, one on the stall alone 38 %, and training without
-  rollouts 57 % (README),
+  checkpoint, a round taking over on a miss at 1 s scored 45 % over 80 seeds and its replicate 31 %, one on the
+  stall alone 38 % over 40; training without rollouts 46 % over 80 (README),
 - where asked (`push_m`), the policy pushes an object: one has slid more than `push_m` in the table's plane,
   without being lifted, since the policy took control or last raised the score. This takes over before the push
   has gone far, so the segment starts about where the object lay (a head that holds the objects' starting poses
