@@ -70,7 +70,8 @@ def test_a_rank_trains_with_its_share_of_the_cores_and_gives_the_threads_back(tm
 @pytest.mark.skipif(CORES < 2, reason="one core: nothing to share")
 def test_beside_busy_processes_a_training_and_a_sim_worker_take_only_the_free_cores():
     """Every core but one kept busy by other processes: a training and a sim worker (sim-eval's, DAgger's
-    rollouts') get one thread each, not all the cores, which ran a rollout 14x slower here."""
+    rollouts') get one thread each, not all the cores: one such worker given both cores here finished a rollout
+    every 145 s, two one-thread workers beside the same job one every 8 s."""
     busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(CORES - 1)]
     try:
         time.sleep(0.5)
