@@ -269,12 +269,11 @@ def view(episode: list[str] = typer.Argument(None, help="DATASET/EPISODE_ID ..."
          out: Path | None = typer.Option(None, "--out", "-o", help="the .rrd file (default: $ABC_HOME/views/...)"),
          spawn: bool = typer.Option(False, "--spawn", help="open the Rerun viewer instead of (or beside) a file")):
     """Episodes as a Rerun recording: cameras, joint states and actions, subtasks, cuts, interventions, quality."""
-    import numpy as np
-
     try:
         from abc_core.data.view import ViewEpisode, write_recording
     except ImportError:
         fail("abc view needs the Rerun SDK: pip install -e '.[view]'")
+    from abc_core.formats.recorder import interventions
     from abc_core.formats.source import source_path
 
     catalog, keys, _ = _chosen(where, episode or [])
@@ -289,8 +288,7 @@ def view(episode: list[str] = typer.Argument(None, help="DATASET/EPISODE_ID ..."
                             list(key))
         flags = None
         if row["source_format"] == "recorder":  # DAgger rollouts record who had control per step
-            found = source_path(row["source_uri"])[0] / "interventions.npy"
-            flags = np.load(found) if found.is_file() else None
+            flags = interventions(source_path(row["source_uri"])[0])
         q = {k: v for k, v in quality.get(key, {}).items() if k not in ("dataset", "episode_id")}
         episodes.append(ViewEpisode(row["cache_uri"], *key, row["prompt"] or "",
                                     tuple((s["start_step"], s["end_step"], s["label"]) for s in subtasks),

@@ -3,11 +3,12 @@
 Does a DAgger round improve a policy? It starts from a checkpoint of a `bench.learning` workspace (`--home`, the
 same DIR that run kept) that succeeds on part of the held-out seeds: by default the one of that run's scored
 checkpoints whose strict success is nearest 40 %. One round runs on this CPU, as `abc dagger` runs it: rollouts of
-the policy with the scripted expert taking over when it stalls or strays (or, with `--push-m`, pushes the bottle),
-recorded and prepared, then training from the checkpoint on the 80:10:10 mixture (the parent's own data as its run
-drew it, the intervention segments, the rest of the round). Printed: strict success and progress before and after
-over the same held-out seeds, with 95 % intervals (Wilson per checkpoint; a paired bootstrap over seeds for the
-change), the intervention ratio, and the round's wall time by stage, with the machine's load at start and end.
+the policy with the scripted expert (`--expert`, an operator style; careful by default) taking over when it stalls
+or strays (or, with `--push-m`, pushes the bottle), recorded and prepared, then training from the checkpoint on the
+80:10:10 mixture (the parent's own data as its run drew it, the intervention segments, the rest of the round).
+Printed: strict success and progress before and after over the same held-out seeds, with 95 % intervals (Wilson
+per checkpoint; a paired bootstrap over seeds for the change), the intervention ratio, and the round's wall time by
+stage, with the machine's load at start and end.
 `--control` also trains from the same checkpoint with the same settings on its own data alone (no rollouts) and
 scores it on the same seeds: the round's gain over that is what its rollouts taught, not its extra steps.
 """
@@ -57,13 +58,14 @@ def moved_at_interventions(catalog, dataset: str) -> np.ndarray:
     had moved from where it started when the expert took over. A head that holds where the objects start is
     given that start for the whole segment, while the expert acts on where the object is now."""
     from abc_core.data.idle import runs
+    from abc_core.formats.recorder import interventions
     from abc_core.formats.source import source_path
     from abc_core.video.cache import CacheEpisode
 
     sources = catalog.episode_sources(dataset)
     moved = []
     for row in catalog.select_episodes(datasets=[dataset]):
-        flags = np.load(source_path(sources[row["episode_id"]])[0] / "interventions.npy").astype(bool)
+        flags = interventions(source_path(sources[row["episode_id"]])[0])
         world = CacheEpisode(row["cache_uri"]).environment_state()
         moved += [100 * float(np.linalg.norm(world[a, :2] - world[0, :2])) for a, _ in runs(flags, True)]
     return np.array(moved)
@@ -110,6 +112,8 @@ def main() -> None:
                         "pushed the bottle this far (m) along the table (default: never)")
     parser.add_argument("--miss-s", type=float, default=None, help="the expert takes over when a hand the policy "
                         "closed still holds nothing this long (s) after (default: bottles' 1 s; 0: never)")
+    parser.add_argument("--expert", default="careful", help="the operator style of the scripted expert that takes "
+                        "over: careful, fast or sloppy (abc_core.sim.experts.STYLES)")
     parser.add_argument("--workers", type=int, default=2, help="sim processes for rollouts and evaluation")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads of the round's training (default: the cores this process may use)")
@@ -132,7 +136,8 @@ def main() -> None:
     train = DaggerConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=20,
                          threads=args.threads)
     row = dagger_round(start, spec, episodes=args.episodes, eval_trials=args.trials, eval_seconds=seconds,
-                       push_m=args.push_m, miss_s=args.miss_s, workers=args.workers, train=train)
+                       expert=args.expert, push_m=args.push_m, miss_s=args.miss_s, workers=args.workers,
+                       train=train)
     rows = {start: trial_results(catalog, start, spec, EVAL_SEED, args.trials),
             row["new_checkpoint"]: trial_results(catalog, row["new_checkpoint"], spec, EVAL_SEED, args.trials)}
     before, after = rows[start], rows[row["new_checkpoint"]]

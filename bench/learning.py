@@ -142,23 +142,26 @@ def success(results: list[tuple[float, bool]]) -> tuple[float, float, float, flo
 
 
 def plot(curves: dict[str, list[tuple[float, tuple]]], flat: dict[str, tuple], title: str, path: Path) -> Path:
-    """Strict success (with its interval) against CPU-minutes per trained policy; references as lines. Each later
-    policy is drawn 0.8 CPU-minutes to the right, so that equal points at the same budget stay apart."""
+    """Strict success (with its interval) and mean progress against CPU-minutes per trained policy, side by side
+    (with several bottles, progress is what moves first); references as lines. Each later policy is drawn 0.8
+    CPU-minutes to the right, so that equal points at the same budget stay apart."""
     from abc_core.plots import pyplot, save_png
 
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for i, (name, points) in enumerate(curves.items()):
-        x = [m + 0.8 * i for m, _ in points]
-        y = np.array([s[1] for _, s in points])
-        err = np.array([[s[1] - s[2], s[3] - s[1]] for _, s in points]).T
-        ax.errorbar(x, 100 * y, yerr=100 * err, marker="o", capsize=4, label=name)
-    for (name, s), style in zip(flat.items(), ("--", ":"), strict=False):
-        ax.axhline(100 * s[1], linestyle=style, color="grey", label=f"{name} ({s[1]:.0%})")
-    ax.set(xlabel="training CPU-minutes", ylabel="strict success on held-out seeds (%)", ylim=(-3, 103), title=title)
-    ax.set_xlim(left=0)
-    ax.legend(loc="best")
-    ax.grid(alpha=0.3)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for ax, which, label in ((axes[0], 1, "strict success"), (axes[1], 0, "mean progress")):
+        for i, (name, points) in enumerate(curves.items()):
+            x = [m + 0.8 * i for m, _ in points]
+            y = np.array([s[which] for _, s in points])
+            err = np.array([[s[1] - s[2], s[3] - s[1]] for _, s in points]).T if which == 1 else None
+            ax.errorbar(x, 100 * y, yerr=None if err is None else 100 * err, marker="o", capsize=4, label=name)
+        for (name, s), style in zip(flat.items(), ("--", ":"), strict=False):
+            ax.axhline(100 * s[which], linestyle=style, color="grey", label=f"{name} ({s[which]:.0%})")
+        ax.set(xlabel="training CPU-minutes", ylabel=f"{label} on held-out seeds (%)", ylim=(-3, 103))
+        ax.set_xlim(left=0)
+        ax.legend(loc="best")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
     fig.tight_layout()
     return save_png(fig, path)
 

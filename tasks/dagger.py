@@ -9,7 +9,6 @@ from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
 from prefect import task
 from prefect.cache_policies import NONE
 
@@ -18,6 +17,7 @@ from abc_core.dagger.sim import TeleopTrigger, dagger_rollout
 from abc_core.data.dataset import EpisodeRef
 from abc_core.episode import FOLDER_GLOB, episode_folder
 from abc_core.eval.runner import ChunkingPolicy
+from abc_core.formats.recorder import INTERVENTIONS, interventions
 from abc_core.formats.source import source_path
 from abc_core.sim import DAGGER_BLOCK, DAGGER_SEED
 from abc_core.sim.env import make_env
@@ -73,7 +73,7 @@ def rollout(checkpoint_path: str, task_spec: str, seed: int, out: str, episode_i
     name, options = parse_task(task_spec)
     folder = episode_folder(Path(out) / name, episode_id)
     if (folder / "episode.json").is_file():  # recorded by an earlier run of this round
-        flags = np.load(folder / "interventions.npy")
+        flags = interventions(folder)
         return {"episode_id": episode_id, "steps": len(flags), "intervention_steps": int(flags.sum())}
     loaded = load_checkpoint(checkpoint_path)
     env = make_env(name, seed, "fast", image_size, **options)
@@ -102,11 +102,10 @@ def collected_rollouts(folder: str) -> list[dict]:
     interventions.npy); a folder with none is refused."""
     found = []
     for episode_json in sorted(Path(folder).glob(f"**/{FOLDER_GLOB}/episode.json")):
-        flags = episode_json.parent / "interventions.npy"
-        if not flags.is_file():
-            raise ValueError(f"{episode_json.parent}: no interventions.npy; a DAgger round takes episodes recorded "
+        marked = interventions(episode_json.parent)
+        if marked is None:
+            raise ValueError(f"{episode_json.parent}: no {INTERVENTIONS}; a DAgger round takes episodes recorded "
                              "with their intervention flags (abc robot dagger)")
-        marked = np.load(flags)
         found.append({"episode_id": json.loads(episode_json.read_text())["episode_id"], "steps": len(marked),
                       "intervention_steps": int(marked.sum())})
     if not found:
@@ -145,7 +144,7 @@ def mixture_parts(dataset: str, parent: str, previous_where: str | None, previou
     round_rows = catalog.select_episodes(datasets=[dataset])
     sources = catalog.episode_sources(dataset)
     folders = {r["episode_id"]: source_path(sources[r["episode_id"]])[0] for r in round_rows}
-    flags = {e: np.load(folder / "interventions.npy") for e, folder in folders.items()}
+    flags = {e: interventions(folder) for e, folder in folders.items()}
     discarded = {e: discarded_spans(folder) for e, folder in folders.items()}
     parts, weights = round_parts(previous, [EpisodeRef(**r) for r in round_rows], flags, previous_mixture,
                                  discarded)

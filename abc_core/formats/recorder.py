@@ -46,6 +46,16 @@ FORMAT = "abc-recorder"
 VERSION = 1
 
 
+INTERVENTIONS = "interventions.npy"
+
+
+def interventions(folder: Path) -> np.ndarray | None:
+    """An episode folder's per-step intervention flags (True where a teleoperator had control), or None where it
+    recorded none."""
+    found = Path(folder) / INTERVENTIONS
+    return np.load(found).astype(bool) if found.is_file() else None
+
+
 def detect(path: Path) -> bool:
     path = Path(path)
     return (path / "episode.json").is_file() or any(path.glob(f"{FOLDER_GLOB}/episode.json")) or any(
@@ -123,8 +133,8 @@ def _episode(folder: Path, meta: dict, name: str, uri: str) -> Episode:
             yield dict(zip(streams, step, strict=True))
 
     extra = dict(meta.get("extra", {}))
-    if (folder / "interventions.npy").is_file():
-        extra["interventions"] = np.load(folder / "interventions.npy").astype(bool)
+    if (flags := interventions(folder)) is not None:
+        extra["interventions"] = flags
     environment = load("environment_state.npy") if (folder / "environment_state.npy").is_file() else None
     return Episode(
         episode_id=str(meta["episode_id"]), task=meta["task"], prompt=meta.get("prompt") or meta["task"],
@@ -189,7 +199,7 @@ class EpisodeRecorder:
         np.save(self.tmp / "states.npy", np.stack(self.states))
         np.save(self.tmp / "actions.npy", np.stack(self.actions))
         if with_interventions:
-            np.save(self.tmp / "interventions.npy", np.array(self.interventions, dtype=bool))
+            np.save(self.tmp / INTERVENTIONS, np.array(self.interventions, dtype=bool))
         if self.environment:
             if len(self.environment) != len(self):
                 raise ValueError(f"{episode_name(self.episode_id)}: environment state at {len(self.environment)} "
