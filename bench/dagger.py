@@ -114,6 +114,8 @@ def main() -> None:
                         "closed still holds nothing this long (s) after (default: bottles' 1 s; 0: never)")
     parser.add_argument("--expert", default="careful", help="the operator style of the scripted expert that takes "
                         "over: careful, fast or sloppy (abc_core.sim.experts.STYLES)")
+    parser.add_argument("--seed", type=int, default=None, help="the rollouts' first seed (default: the round's "
+                        "block of DAgger seeds); the same settings with another seed are another round, a replicate")
     parser.add_argument("--workers", type=int, default=2, help="sim processes for rollouts and evaluation")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads of the round's training (default: the cores this process may use)")
@@ -135,9 +137,9 @@ def main() -> None:
     seconds = trial_cap(catalog, start, spec, args.trials, args.seconds)
     train = DaggerConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=20,
                          threads=args.threads)
-    row = dagger_round(start, spec, episodes=args.episodes, eval_trials=args.trials, eval_seconds=seconds,
-                       expert=args.expert, push_m=args.push_m, miss_s=args.miss_s, workers=args.workers,
-                       train=train)
+    row = dagger_round(start, spec, episodes=args.episodes, seed=args.seed, eval_trials=args.trials,
+                       eval_seconds=seconds, expert=args.expert, push_m=args.push_m, miss_s=args.miss_s,
+                       workers=args.workers, train=train)
     rows = {start: trial_results(catalog, start, spec, EVAL_SEED, args.trials),
             row["new_checkpoint"]: trial_results(catalog, row["new_checkpoint"], spec, EVAL_SEED, args.trials)}
     before, after = rows[start], rows[row["new_checkpoint"]]
