@@ -153,8 +153,8 @@ def plot(curves: dict[str, list[tuple[float, tuple]]], flat: dict[str, tuple], t
         for i, (name, points) in enumerate(curves.items()):
             x = [m + 0.8 * i for m, _ in points]
             y = np.array([s[which] for _, s in points])
-            err = np.array([[s[1] - s[2], s[3] - s[1]] for _, s in points]).T if which == 1 else None
-            ax.errorbar(x, 100 * y, yerr=None if err is None else 100 * err, marker="o", capsize=4, label=name)
+            err = 100 * np.array([[s[1] - s[2], s[3] - s[1]] for _, s in points]).T if which == 1 else None
+            ax.errorbar(x, 100 * y, yerr=err, marker="o", capsize=4, label=name)
         for (name, s), style in zip(flat.items(), ("--", ":"), strict=False):
             ax.axhline(100 * s[which], linestyle=style, color="grey", label=f"{name} ({s[which]:.0%})")
         ax.set(xlabel="training CPU-minutes", ylabel=f"{label} on held-out seeds (%)", ylim=(-3, 103))

@@ -44,9 +44,7 @@ from abc_core.video.encode import EncoderSettings, VideoWriter
 
 FORMAT = "abc-recorder"
 VERSION = 1
-
-
-INTERVENTIONS = "interventions.npy"
+INTERVENTIONS = "interventions.npy"  #: the optional per-step flags of who had control
 
 
 def interventions(folder: Path) -> np.ndarray | None:
