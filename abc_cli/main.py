@@ -22,6 +22,7 @@ from abc_cli.robot import app as robot_app
 from abc_cli.robot import serve_policy as serve_policy_command
 from abc_cli.settings import config_options
 from abc_cli.sim import app as sim_app
+from abc_core.demo import DemoConfig
 from abc_core.train.config import DaggerConfig, FinetuneConfig, TrainConfig
 from abc_core.workspace import Workspace
 
@@ -358,23 +359,14 @@ def serve(port: int = typer.Option(4200, "--port", help="the Prefect server's po
 
 
 @app.command()
-def demo(episodes: int = typer.Option(40, "--episodes", help="expert demonstrations of bottles (one bottle)"),
-         pretrain_minutes: float = typer.Option(12.0, "--pretrain-minutes", help="pretraining's CPU-time budget"),
-         pretrain_steps: int = typer.Option(10_000, "--pretrain-steps", help="pretraining's steps at most"),
-         finetune_steps: int = typer.Option(100, "--finetune-steps"),
-         dagger_episodes: int = typer.Option(2, "--dagger-episodes", help="rollouts in the DAgger round"),
-         dagger_steps: int = typer.Option(60, "--dagger-steps", help="training steps of the DAgger round"),
-         trials: int = typer.Option(10, "--trials", help="sim trials per checkpoint"),
-         seconds: float = typer.Option(15.0, "--seconds", help="sim-time cap of a trial"),
-         real_trials: int = typer.Option(5, "--real-trials", help="real-robot trials queued for the first policy"),
-         workers: int = typer.Option(2, "--workers", "-j")) -> None:
+@config_options(DemoConfig, "settings")
+def demo(settings: DemoConfig) -> None:
     """The whole DAG on this machine: sim demonstrations → prepare-data → pretrain → sim-eval → real-eval queue →
     finetune → a DAgger round → sim-eval, then the report. A rerun resumes where the last one stopped."""
     from flows.demo import demo as flow
 
     ws = Workspace.from_env().create()
-    result = flow(episodes, pretrain_minutes, pretrain_steps, finetune_steps, dagger_episodes, dagger_steps, trials,
-                  seconds, real_trials, workers)
+    result = flow(settings)
     status()
     from catalog import Catalog
 

@@ -103,13 +103,14 @@ def trial_results(catalog, checkpoint_id: str, spec: str, seed: int, trials: int
 
 
 def first_frame_error(folder: str, train: list, spec: str, trials: int) -> str:
-    """How far (cm, RMS over the held-out trials, in x and y) the checkpoint's environment-state readout puts the
-    bottle in each trial's first frame, rendered as a demonstration records it (both arms at home): where the
-    policy must find it before it has moved, what its vision knows of where to reach. "-" where the policy has no
-    readout."""
+    """How far (cm, RMS over the held-out trials and every bottle, in x and y) the checkpoint's environment-state
+    readout puts the bottles in each trial's first frame, rendered as a demonstration records it (both arms at
+    home): where the policy must find them before it has moved, what its vision knows of where to reach. "-" where
+    the policy has no readout."""
     import torch
 
     from abc_core.data.dataset import environment_stats
+    from abc_core.layout import OBJECT_POSE, environment_target
     from abc_core.train import load_checkpoint
     from abc_core.train.placements import PlacementRenders
 
@@ -123,7 +124,9 @@ def first_frame_error(folder: str, train: list, spec: str, trials: int) -> str:
     with torch.no_grad():
         estimate = policy.aux_state(policy.summaries(held.images(np.arange(trials)))[0].flatten(1))
     error = stats.unnormalize(estimate.double().numpy()) - stats.unnormalize(held.targets.astype(np.float64))
-    x, y = 100 * np.sqrt(np.mean(error[:, :2] ** 2, axis=0))  # every target begins x, y, z
+    per_object = environment_target(np.eye(1, OBJECT_POSE, 3), c.environment_target).shape[1]
+    error = error.reshape(trials, -1, per_object)  # every object's block begins x, y, z
+    x, y = 100 * np.sqrt(np.mean(error[..., :2] ** 2, axis=(0, 1)))
     return f"{x:.1f}, {y:.1f}"
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
+from abc_core.demo import DemoConfig
 from abc_core.train import DaggerConfig, FinetuneConfig, TrainConfig
 from abc_core.workspace import Workspace
 from flows.dagger_round import dagger_round
@@ -23,30 +24,27 @@ DATASET = "sim-bottles1"
 
 
 @flow(name="demo")
-def demo(episodes: int = 40, pretrain_minutes: float = 12.0, pretrain_steps: int = 10_000, finetune_steps: int = 100,
-         dagger_episodes: int = 2, dagger_steps: int = 60, trials: int = 10, seconds: float = 15.0,
-         real_trials: int = 5, workers: int = 2) -> dict:
-    """`pretrain_minutes`: the CPU time pretraining stops at (the tiny recipe, with a shorter vision stage: 750
-    steps on 2000 placement renders), unless it reaches `pretrain_steps` first; `seconds`: the sim-time cap of an
-    evaluation trial (the expert needs 3.5 to 8 s)."""
+def demo(settings: DemoConfig = DemoConfig()) -> dict:
+    """The whole DAG at the sizes of `settings` (abc_core.demo.DemoConfig: the `abc demo` options)."""
+    s = settings
     ws = Workspace.from_env().create()
     raw = ws.data_dir / "sim-demos"
-    demonstrations(TASK, episodes, str(raw), workers=workers)
-    prepare_data([str(raw)], "recorder", DATASET, category="pick-and-place", val_fraction=0.15, workers=workers)
-    stage = min(750, pretrain_steps // 4)
+    demonstrations(TASK, s.episodes, str(raw), workers=s.workers)
+    prepare_data([str(raw)], "recorder", DATASET, category="pick-and-place", val_fraction=0.15, workers=s.workers)
+    stage = min(750, s.pretrain_steps // 4)
     base = pretrain(datasets=[DATASET], run_name="demo-pretrain", train=TrainConfig(
-        steps=pretrain_steps, cpu_budget_s=60 * pretrain_minutes, vision_steps=stage, placement_task=TASK,
+        steps=s.pretrain_steps, cpu_budget_s=60 * s.pretrain_minutes, vision_steps=stage, placement_task=TASK,
         placement_renders=min(2000, 32 * stage), eval_every=500, checkpoint_every=None,
         threads=1))["last"]  # one thread: its CPU budget is its wall time, beside whatever else the machine runs
-    evaluation = {"trials": trials, "max_seconds": seconds, "workers": workers}  # on the held-out seeds
+    evaluation = {"trials": s.trials, "max_seconds": s.seconds, "workers": s.workers}  # on the held-out seeds
     sim_eval([base], [TASK], **evaluation)
-    queue = real_eval_queue([base], [TASK], trials=real_trials)
+    queue = real_eval_queue([base], [TASK], trials=s.real_trials)
     tuned = finetune(base, datasets=[DATASET], where="operator_id = 'op-careful'", run_name="demo-finetune",
-                     train=FinetuneConfig(steps=finetune_steps, batch_size=16, lr=1e-4, warmup_steps=10,
-                                          eval_every=finetune_steps, checkpoint_every=finetune_steps))["last"]
-    round_ = dagger_round(tuned, TASK, episodes=dagger_episodes, eval_trials=trials, eval_seconds=seconds,
-                          previous_datasets=[DATASET], workers=workers,
-                          train=DaggerConfig(steps=dagger_steps, batch_size=16))
+                     train=FinetuneConfig(steps=s.finetune_steps, batch_size=16, lr=1e-4, warmup_steps=10,
+                                          eval_every=s.finetune_steps, checkpoint_every=s.finetune_steps))["last"]
+    round_ = dagger_round(tuned, TASK, episodes=s.dagger_episodes, eval_trials=s.trials, eval_seconds=s.seconds,
+                          previous_datasets=[DATASET], workers=s.workers,
+                          train=DaggerConfig(steps=s.dagger_steps, batch_size=16))
     checkpoints = [base, tuned, round_["new_checkpoint"]]
     scores = sim_eval(checkpoints, [TASK], **evaluation)["scores"]
     report = workspace_report(str(ws.catalog_path), str(ws.report_dir), str(ws.root))

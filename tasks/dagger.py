@@ -9,6 +9,7 @@ from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 from prefect import task
 from prefect.cache_policies import NONE
 
@@ -67,14 +68,18 @@ def plan_round(checkpoint: str | None, task_spec: str, episodes: int, seed: int 
             "seeds": list(range(first, first + episodes))}
 
 
+def recorded(episode_id: str, flags: np.ndarray) -> dict:
+    """An episode's steps and intervention steps, from its intervention flags."""
+    return {"episode_id": episode_id, "steps": len(flags), "intervention_steps": int(flags.sum())}
+
+
 def rollout(checkpoint_path: str, task_spec: str, seed: int, out: str, episode_id: str, image_size: int,
             runner: dict) -> dict:
     """One recorded rollout (runs in a worker process of `rollouts`)."""
     name, options = parse_task(task_spec)
     folder = episode_folder(Path(out) / name, episode_id)
     if (folder / "episode.json").is_file():  # recorded by an earlier run of this round
-        flags = interventions(folder)
-        return {"episode_id": episode_id, "steps": len(flags), "intervention_steps": int(flags.sum())}
+        return recorded(episode_id, interventions(folder))
     loaded = load_checkpoint(checkpoint_path)
     env = make_env(name, seed, "fast", image_size, **options)
     try:
@@ -106,8 +111,7 @@ def collected_rollouts(folder: str) -> list[dict]:
         if marked is None:
             raise ValueError(f"{episode_json.parent}: no {INTERVENTIONS}; a DAgger round takes episodes recorded "
                              "with their intervention flags (abc robot dagger)")
-        found.append({"episode_id": json.loads(episode_json.read_text())["episode_id"], "steps": len(marked),
-                      "intervention_steps": int(marked.sum())})
+        found.append(recorded(json.loads(episode_json.read_text())["episode_id"], marked))
     if not found:
         raise ValueError(f"{folder}: no recorded episodes")
     return found

@@ -51,3 +51,9 @@ def test_demo_runs_the_whole_dag_and_a_rerun_resumes(workspace):
     again = runner.invoke(app, ["demo", *MICRO])
     assert again.exit_code == 0, again.output
     assert counts(catalog) == before  # nothing recorded, trained, evaluated or queued twice
+
+
+def test_demo_refuses_an_empty_setting_before_it_starts(workspace):
+    result = runner.invoke(app, ["demo", "--episodes", "0", "--trials", "0"])
+    assert result.exit_code != 0 and "episodes 0, trials 0; expected at least 1" in result.output
+    assert not workspace.catalog_path.exists()

@@ -1,6 +1,6 @@
 """The import direction the README's layout section shows: inside `abc_core`, a stage imports only from the
-stages before it (codec → formats → sim → training cache → data → models → train → eval → dagger → robot → report);
-`abc_core` and `catalog` import no Prefect, `tasks` or `flows`; `tasks` import no `flows`."""
+stages before it (codec → formats → sim → training cache → data → models → train → eval → dagger → robot → report
+→ demo); `abc_core` and `catalog` import no Prefect, `tasks` or `flows`; `tasks` import no `flows`."""
 
 import ast
 from pathlib import Path
@@ -21,6 +21,7 @@ STAGES = [
     ("abc_core.dagger", 9),
     ("abc_core.robot", 10),  # the station's nodes, the policy server, deployment
     ("abc_core.report", 11),
+    ("abc_core.demo", 12),  # the demo's sizes, over the whole DAG
 ]
 
 
